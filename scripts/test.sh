@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# The whole test suite: the trainer's pytest suite and the Rust tests.
+# Creates .venv (PyTorch, onnxruntime, ...) on first use.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup-python.sh
+echo "== trainer (pytest)"
+(cd trainer && ../.venv/bin/python -m pytest -q)
+echo "== service (cargo test)"
+cargo test --workspace --locked

@@ -1,0 +1,100 @@
+"""Model configurations: one code path, two sizes.
+
+`paper` is the configuration of the SLoFT paper (DINOv2-base-like ViT-B/14 with
+registers, floorplan 518, image 630). `tiny` is small enough to train on two
+CPU cores and to answer a frame in a few milliseconds in tract.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    kind: str  # "vit" or "cnn"
+    size: int  # square input side in pixels
+    patch: int  # stride from input pixels to one token
+    dim: int
+    # ViT only
+    depth: int = 0
+    heads: int = 0
+    registers: int = 0
+    mlp_ratio: float = 4.0
+    # CNN only: channels of each stride-2 stage; the token stride is 2**len(widths)
+    widths: tuple[int, ...] = ()
+    blocks: int = 1  # residual blocks per CNN stage
+
+    @property
+    def grid(self) -> int:
+        return self.size // self.patch
+
+    @property
+    def tokens(self) -> int:
+        return self.grid * self.grid
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str
+    floorplan: EncoderConfig
+    image: EncoderConfig
+    dim: int  # token dim shared by both encoders and the fusion decoder
+    fusion_layers: int
+    fusion_heads: int
+    head_channels: int  # channels of the 2D position head
+    head_blocks: int  # 3x3 conv + BN + ReLU blocks at token-grid resolution
+    aggregator_layers: int  # pairs of (spatial, temporal) self-attention layers
+    aggregator_heads: int
+    aggregator_mlp_ratio: float
+    dropout: float = 0.1
+    max_frames: int = 7
+    kappa_scale: float = 64.0
+    kappa_offset: float = 0.01
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def paper() -> ModelConfig:
+    vit = dict(kind="vit", patch=14, dim=768, depth=12, heads=12, registers=4)
+    return ModelConfig(
+        name="sloft-paper",
+        floorplan=EncoderConfig(size=518, **vit),
+        image=EncoderConfig(size=630, **vit),
+        dim=768,
+        fusion_layers=2,
+        fusion_heads=12,
+        head_channels=256,
+        head_blocks=2,
+        aggregator_layers=1,
+        aggregator_heads=12,
+        aggregator_mlp_ratio=2.0,
+    )
+
+
+def tiny() -> ModelConfig:
+    return ModelConfig(
+        name="sloft-tiny",
+        floorplan=EncoderConfig(kind="cnn", size=192, patch=4, dim=96, widths=(32, 64), blocks=2),
+        image=EncoderConfig(kind="cnn", size=128, patch=8, dim=96, widths=(32, 64, 96), blocks=1),
+        dim=96,
+        fusion_layers=2,
+        fusion_heads=4,
+        head_channels=48,
+        head_blocks=2,
+        aggregator_layers=1,
+        aggregator_heads=4,
+        aggregator_mlp_ratio=2.0,
+    )
+
+
+CONFIGS = {"paper": paper, "tiny": tiny}
+
+
+def get(name: str) -> ModelConfig:
+    try:
+        return CONFIGS[name]()
+    except KeyError:
+        raise SystemExit(f"unknown model config {name!r}; choose one of {sorted(CONFIGS)}") from None

@@ -1,0 +1,196 @@
+"""Training and evaluation samples from the synthetic world.
+
+A *pool* holds, for each floor, one rasterised plan (already preprocessed to
+the model's floorplan input) and a few walks of up to 7 frames (camera views
+already letterboxed to the image input size, kept as uint8 to save memory),
+with every frame's ground truth in preprocessed-plan pixels and plan yaw.
+Building a pool is deterministic from (split, seed); batches are drawn from it
+with augmentation so that one plan encode serves several frames.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+
+from . import world
+from .config import ModelConfig
+from .preprocess import letterbox_geometry, preprocess
+
+VIEW_W, VIEW_H = 160, 120  # rendered camera frames (4:3), downscaled like served frames
+SPLIT_SALT = {"train": 11, "val": 23, "test": 37}
+
+
+@dataclass
+class FloorSample:
+    seed: int
+    plan: np.ndarray  # float32 [3, Sf, Sf], preprocessed
+    valid: np.ndarray  # bool [Sf, Sf], inside the resized plan
+    scale: float  # preprocessed px per original plan px
+    ppm: float  # original plan pixels per meter
+    plan_image: np.ndarray  # the original plan (uint8 HxWx3), for fixtures and overlays
+    frames: np.ndarray  # uint8 [W, T, Hi, Wi, 3], letterboxed views (top-left, no padding)
+    xy: np.ndarray  # float32 [W, T, 2] ground truth in preprocessed plan pixels
+    yaw: np.ndarray  # float32 [W, T] plan yaw, radians
+    ambiguous: bool
+
+
+def view_to_input_uint8(view: np.ndarray, size: int) -> np.ndarray:
+    """Downscale a rendered view as the service would (aspect kept); uint8."""
+    geo = letterbox_geometry(view.shape[1], view.shape[0], size)
+    img = Image.fromarray(view)
+    if (geo.width, geo.height) != (img.width, img.height):
+        img = img.resize((geo.width, geo.height), Image.BILINEAR)
+    return np.asarray(img)
+
+
+def make_floor_sample(seed: int, split: str, cfg: ModelConfig, walks: int, frames: int) -> FloorSample:
+    floor = world.make_floor(seed)
+    rng = np.random.default_rng([seed, SPLIT_SALT[split]])
+    rotation = float(rng.choice([0.0, 90.0, 180.0, 270.0]))
+    plan = world.render_plan(floor, rng, rotation_deg=rotation)
+    sf = cfg.floorplan.size
+    tensor, geo = preprocess(plan.image, sf, cfg.mean, cfg.std)
+    valid = np.zeros((sf, sf), bool)
+    valid[: geo.height, : geo.width] = True
+    views, xys, yaws = [], [], []
+    for _ in range(walks):
+        poses = world.sample_walk(floor, rng, frames)
+        vs, xy, yw = [], [], []
+        for pose in poses:
+            view = world.render_view(floor, pose, VIEW_W, VIEW_H, rng=rng)
+            vs.append(view_to_input_uint8(view, cfg.image.size))
+            px = plan.to_px(np.array([pose.x, pose.y]))
+            xy.append(px * geo.scale)
+            yw.append(plan.yaw_to_plan(pose.yaw))
+        views.append(np.stack(vs))
+        xys.append(np.stack(xy))
+        yaws.append(yw)
+    return FloorSample(seed, tensor, valid, geo.scale, plan.ppm, plan.image, np.stack(views),
+                       np.asarray(xys, np.float32), np.asarray(yaws, np.float32), bool(floor.is_ambiguous))
+
+
+def build_pool(split: str, floors: int, cfg: ModelConfig, walks: int = 4, frames: int = 7,
+               progress: bool = True) -> list[FloorSample]:
+    seeds = world.split_seeds(split, floors)
+    it = seeds
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(seeds, desc=f"{split} floors", unit="floor")
+    return [make_floor_sample(s, split, cfg, walks, frames) for s in it]
+
+
+def frames_to_tensor(frames: np.ndarray, size: int, mean, std) -> torch.Tensor:
+    """uint8 [..., h, w, 3] (already letterboxed size) -> normalised, padded [..., 3, size, size]."""
+    x = torch.from_numpy(frames).float().div_(255.0)
+    x = (x - torch.tensor(mean)) / torch.tensor(std)
+    x = x.movedim(-1, -3)
+    h, w = x.shape[-2:]
+    return F.pad(x, (0, size - w, 0, size - h))
+
+
+def augment_frames(x: torch.Tensor, rng: np.random.Generator, mean, std, hw: tuple[int, int]) -> torch.Tensor:
+    """Colour jitter and random erasing on normalised [B,3,S,S] frames whose
+    image content covers the top-left hw = (h, w)."""
+    b = x.shape[0]
+    m = torch.tensor(mean)[None, :, None, None]
+    s = torch.tensor(std)[None, :, None, None]
+    img = x * s + m
+    bright = torch.from_numpy(rng.uniform(0.75, 1.25, (b, 1, 1, 1))).float()
+    contrast = torch.from_numpy(rng.uniform(0.75, 1.25, (b, 1, 1, 1))).float()
+    tint = torch.from_numpy(rng.uniform(0.92, 1.08, (b, 3, 1, 1))).float()
+    mu = img.mean(dim=(1, 2, 3), keepdim=True)
+    img = ((img - mu) * contrast + mu) * bright * tint
+    out = (img.clamp(0, 1) - m) / s
+    pad = x == 0  # keep the padding exactly at pad_value
+    out = out.masked_fill(pad.all(dim=1, keepdim=True), 0.0)
+    for i in range(b):
+        if rng.random() < 0.3:
+            hh, ww = int(rng.integers(hw[0] // 12, hw[0] // 3)), int(rng.integers(hw[1] // 12, hw[1] // 3))
+            y0, x0 = int(rng.integers(0, hw[0] - hh)), int(rng.integers(0, hw[1] - ww))
+            out[i, :, y0:y0 + hh, x0:x0 + ww] = torch.from_numpy(rng.normal(0, 1, (3, 1, 1))).float()
+    return out
+
+
+def plan_affine(plan: torch.Tensor, xy: np.ndarray, yaw: np.ndarray, rng: np.random.Generator,
+                valid: np.ndarray, max_rot_deg=20.0, max_shift=0.1):
+    """Rotate (up to +-max_rot_deg) and translate (up to max_shift of the side)
+    one preprocessed plan [3,S,S]; ground truth transformed alike.
+    Returns plan, xy, yaw; if a ground-truth point would leave the valid area,
+    the sample is returned unchanged."""
+    s = plan.shape[-1]
+    theta = math.radians(rng.uniform(-max_rot_deg, max_rot_deg))
+    t = rng.uniform(-max_shift, max_shift, 2) * s
+    c = np.array([s / 2.0, s / 2.0])
+    # displayed counter-clockwise rotation by theta in a y-down image
+    rot = np.array([[math.cos(theta), math.sin(theta)], [-math.sin(theta), math.cos(theta)]])
+    new_xy = (xy - c) @ rot.T + c + t
+    ok = np.all((new_xy >= 0) & (new_xy < s))
+    if ok:
+        ij = np.clip(new_xy.astype(int), 0, s - 1)
+        ok = bool(valid[ij[..., 1], ij[..., 0]].all())
+    if not ok:
+        return plan, xy, yaw
+    # inverse map for grid_sample: output pixel p comes from rot^-1 (p - c - t) + c
+    inv = rot.T
+    a = torch.tensor(inv, dtype=torch.float32)
+    off = torch.tensor(c - inv @ (c + t), dtype=torch.float32)
+    # normalised coords (align_corners=False): u = 2p/s - 1 with pixel edges at integers
+    b = a @ torch.ones(2) + off * (2.0 / s) - 1.0
+    grid_theta = torch.cat([a, b[:, None]], dim=1)[None]
+    grid = F.affine_grid(grid_theta, (1, 3, s, s), align_corners=False)
+    out = F.grid_sample(plan[None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
+    return out, new_xy.astype(np.float32), (yaw + theta).astype(np.float32)
+
+
+class Batcher:
+    """Draws single-frame and sequence batches from a pool."""
+
+    def __init__(self, pool: list[FloorSample], cfg: ModelConfig, seed: int, augment: bool = True):
+        self.pool, self.cfg, self.augment = pool, cfg, augment
+        self.rng = np.random.default_rng(seed)
+
+    def batch(self, plans: int, frames_per_plan: int, seq_len: int = 1) -> dict:
+        """plans x frames_per_plan targets; with seq_len > 1 each target comes
+        with the seq_len - 1 frames before it in its walk."""
+        cfg, rng = self.cfg, self.rng
+        idx = rng.choice(len(self.pool), plans, replace=False)
+        plan_t, valid_t, frames, xy, yaw, plan_of = [], [], [], [], [], []
+        for pi, i in enumerate(idx):
+            fs = self.pool[i]
+            n_walks, n_t = fs.xy.shape[:2]
+            w = rng.integers(0, n_walks, frames_per_plan)
+            t = rng.integers(seq_len - 1, n_t, frames_per_plan)
+            sel_xy = fs.xy[w, t]
+            sel_yaw = fs.yaw[w, t]
+            p = torch.from_numpy(fs.plan)
+            if self.augment and rng.random() < 0.8:
+                p, sel_xy, sel_yaw = plan_affine(p, sel_xy, sel_yaw, rng, fs.valid)
+            plan_t.append(p)
+            valid_t.append(torch.from_numpy(fs.valid))
+            for k in range(frames_per_plan):
+                frames.append(fs.frames[w[k], t[k] - seq_len + 1: t[k] + 1])
+                plan_of.append(pi)
+            xy.append(sel_xy)
+            yaw.append(sel_yaw)
+        frames = np.stack(frames)
+        hw = frames.shape[-3:-1]
+        f = frames_to_tensor(frames, cfg.image.size, cfg.mean, cfg.std)  # [B, M, 3, S, S]
+        b, m = f.shape[:2]
+        f = f.reshape(b * m, *f.shape[2:])
+        if self.augment:
+            f = augment_frames(f, rng, cfg.mean, cfg.std, hw)
+        plan_of = torch.tensor(plan_of)
+        return {
+            "plans": torch.stack(plan_t),
+            "plan_of": plan_of,
+            "frames": f.reshape(b, m, *f.shape[1:]),
+            "xy": torch.from_numpy(np.concatenate(xy)).float(),
+            "yaw": torch.from_numpy(np.concatenate(yaw)).float(),
+            "valid": torch.stack(valid_t)[plan_of][:, None].float(),
+        }

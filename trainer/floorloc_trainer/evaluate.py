@@ -1,0 +1,160 @@
+"""Evaluate a checkpoint on the synthetic test floors.
+
+    python -m floorloc_trainer.evaluate --checkpoint runs/tiny/last.pt --out runs/tiny/eval.json
+
+Metrics of the paper (R@0.1m, R@0.5m, R@1m, R@1m30deg, median position and
+yaw error) for single frames and for 7-frame sequences (the same target
+frames), on all test floors and on the ambiguous ones (a room type repeated),
+beside two baselines (uniform random guess, floorplan centre), and error by
+confidence decile (kappa and heatmap peak probability).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import config as configs
+from .data import frames_to_tensor
+from .export import load_model
+from .train import load_or_build_pool
+
+
+def metrics(err_m: np.ndarray, yaw_err_deg: np.ndarray) -> dict:
+    e, y = np.asarray(err_m), np.asarray(yaw_err_deg)
+    if len(e) == 0:
+        return {"frames": 0}
+    return {
+        "r_0_1m": float((e <= 0.1).mean()),
+        "r_0_5m": float((e <= 0.5).mean()),
+        "r_1m": float((e <= 1.0).mean()),
+        "r_1m_30deg": float(((e <= 1.0) & (y <= 30.0)).mean()),
+        "median_xy_m": float(np.median(e)),
+        "median_yaw_deg": float(np.median(y)),
+        "frames": int(len(e)),
+    }
+
+
+def yaw_diff_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = np.asarray(a) - np.asarray(b)
+    return np.abs(np.degrees(np.arctan2(np.sin(d), np.cos(d))))
+
+
+def deciles(conf: np.ndarray, err: np.ndarray) -> list[dict]:
+    order = np.argsort(conf)
+    out = []
+    for k, part in enumerate(np.array_split(order, 10)):
+        if len(part) == 0:
+            continue
+        out.append({"decile": k + 1, "conf_min": float(conf[part].min()), "conf_max": float(conf[part].max()),
+                    "median_xy_m": float(np.median(err[part])), "r_1m": float((err[part] <= 1).mean())})
+    return out
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    ra = np.argsort(np.argsort(a)).astype(float)
+    rb = np.argsort(np.argsort(b)).astype(float)
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+@torch.no_grad()
+def run(model, pool, cfg, rng: np.random.Generator) -> dict:
+    rows = []
+    for fs in pool:
+        plan_tok = model.floorplan_encoder(torch.from_numpy(fs.plan)[None])
+        walks = fs.frames.shape[0]
+        frames = frames_to_tensor(fs.frames, cfg.image.size, cfg.mean, cfg.std)  # [W, T, 3, S, S]
+        w, t = frames.shape[:2]
+        tok = model.image_encoder(frames.reshape(w * t, *frames.shape[2:])).reshape(w, t, -1, cfg.dim)
+        single = model.fusion(tok[:, -1], plan_tok.expand(w, -1, -1))
+        agg = torch.cat([model.aggregator(tok[i:i + 1]) for i in range(w)])
+        seq = model.fusion(agg, plan_tok.expand(w, -1, -1))
+        valid = torch.from_numpy(fs.valid).flatten()
+        h_px, w_px = fs.plan_image.shape[:2]
+        for mode, (heat, orient, kappa) in (("single", single), ("sequence", seq)):
+            logits = heat[:, 0].flatten(1).masked_fill(~valid, -1e9)
+            prob = torch.softmax(logits, dim=1)
+            peak = prob.argmax(dim=1)
+            size = heat.shape[-1]
+            for i in range(walks):
+                pi, pj = divmod(int(peak[i]), size)
+                gx, gy = fs.xy[i, -1] / fs.scale  # original plan px
+                ex = (pj + 0.5) / fs.scale - gx
+                ey = (pi + 0.5) / fs.scale - gy
+                yaw = math.atan2(float(orient[i, 1]), float(orient[i, 0]))
+                rows.append({
+                    "mode": mode, "ambiguous": fs.ambiguous,
+                    "err_m": math.hypot(ex, ey) / fs.ppm,
+                    "yaw_err": float(yaw_diff_deg(yaw, fs.yaw[i, -1])),
+                    "kappa": cfg.kappa_offset + cfg.kappa_scale * float(kappa[i, 0]),
+                    "peak_p": float(prob[i, peak[i]]),
+                })
+                if mode == "single":
+                    ux, uy = rng.uniform(0, w_px), rng.uniform(0, h_px)
+                    uyaw = rng.uniform(-math.pi, math.pi)
+                    for name, (bx, by, byaw) in (("uniform", (ux, uy, uyaw)), ("center", (w_px / 2, h_px / 2, 0.0))):
+                        rows.append({"mode": name, "ambiguous": fs.ambiguous,
+                                     "err_m": math.hypot(bx - gx, by - gy) / fs.ppm,
+                                     "yaw_err": float(yaw_diff_deg(byaw, fs.yaw[i, -1]))})
+    return summarize(rows)
+
+
+def summarize(rows: list[dict]) -> dict:
+    def sel(mode, amb=None):
+        r = [x for x in rows if x["mode"] == mode and (amb is None or x["ambiguous"] == amb)]
+        return r, np.array([x["err_m"] for x in r]), np.array([x["yaw_err"] for x in r])
+
+    res: dict = {}
+    for mode in ("single", "sequence"):
+        r, e, y = sel(mode)
+        res[mode] = metrics(e, y)
+        _, ea, ya = sel(mode, True)
+        res[mode + "_ambiguous"] = metrics(ea, ya)
+        kappa = np.array([x["kappa"] for x in r])
+        peak = np.array([x["peak_p"] for x in r])
+        res[mode + "_confidence"] = {
+            "spearman_kappa_vs_yaw_err": spearman(kappa, y),
+            "spearman_peak_p_vs_xy_err": spearman(peak, e),
+            "by_peak_probability_decile": deciles(peak, e),
+            "by_kappa_decile": [d | {"median_yaw_deg": float(np.median(y[p]))}
+                                for d, p in zip(deciles(kappa, e), np.array_split(np.argsort(kappa), 10))],
+        }
+    res["baselines"] = {name: metrics(*sel(name)[1:]) for name in ("uniform", "center")}
+    return res
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="tiny", choices=sorted(configs.CONFIGS))
+    ap.add_argument("--checkpoint", help="checkpoint (.pt); random weights if absent")
+    ap.add_argument("--floors", type=int, default=150, help="test floors")
+    ap.add_argument("--walks", type=int, default=6, help="7-frame walks per test floor")
+    ap.add_argument("--cache", default=".cache")
+    ap.add_argument("--out", help="write the JSON here")
+    ap.add_argument("--threads", type=int, default=0)
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model, _ = load_model(args.config, args.checkpoint, 0)
+    cfg = model.cfg
+    pool = load_or_build_pool("test", args.floors, cfg, args.walks, Path(args.cache) if args.cache else None)
+    res = run(model, pool, cfg, np.random.default_rng(12345))
+    res["test_floors"] = len(pool)
+    res["ambiguous_floors"] = int(sum(fs.ambiguous for fs in pool))
+    text = json.dumps(res, indent=2)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    for k in ("single", "sequence", "single_ambiguous", "sequence_ambiguous"):
+        print(k, json.dumps(res[k]))
+    for k, v in res["baselines"].items():
+        print("baseline", k, json.dumps(v))
+    print("confidence (single): spearman(peak_p, xy err) = %.3f, spearman(kappa, yaw err) = %.3f" % (
+        res["single_confidence"]["spearman_peak_p_vs_xy_err"], res["single_confidence"]["spearman_kappa_vs_yaw_err"]))
+
+
+if __name__ == "__main__":
+    main()

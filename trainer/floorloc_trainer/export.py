@@ -1,0 +1,210 @@
+"""Export a SLoFT model as a floorloc bundle (docs/model-bundle.md).
+
+    python -m floorloc_trainer.export --config tiny --checkpoint runs/tiny/last.pt --out ../models/sloft-tiny
+    python -m floorloc_trainer.export --config paper --out /tmp/sloft-paper     # random weights unless --checkpoint
+
+Writes one ONNX file per stage (opset 18, dynamo exporter), manifest.json,
+and, with --fixtures, parity fixtures made from a synthetic test floor.
+Every stage is checked against PyTorch in onnxruntime before the manifest is
+written.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import config as configs
+from .model import SLoFT, count_params
+
+FORMAT_VERSION = 1
+
+
+class FloorplanStage(nn.Module):
+    def __init__(self, m: SLoFT):
+        super().__init__()
+        self.m = m.floorplan_encoder
+
+    def forward(self, floorplan):
+        return self.m(floorplan)
+
+
+class ImageStage(nn.Module):
+    def __init__(self, m: SLoFT):
+        super().__init__()
+        self.m = m.image_encoder
+
+    def forward(self, image):
+        return self.m(image)
+
+
+class AggregatorStage(nn.Module):
+    def __init__(self, m: SLoFT):
+        super().__init__()
+        self.m = m.aggregator
+
+    def forward(self, frame_tokens):
+        return self.m(frame_tokens)
+
+
+class FusionStage(nn.Module):
+    def __init__(self, m: SLoFT):
+        super().__init__()
+        self.m = m.fusion
+
+    def forward(self, image_tokens, floorplan_tokens):
+        return self.m(image_tokens, floorplan_tokens)
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def stage_specs(model: SLoFT):
+    cfg = model.cfg
+    c, sf, si = cfg.dim, cfg.floorplan.size, cfg.image.size
+    kf, ki = cfg.floorplan.tokens, cfg.image.tokens
+    batch = torch.export.Dim("batch", min=1, max=64)
+    frames = torch.export.Dim("frames", min=1, max=cfg.max_frames)
+    return {
+        "floorplan_encoder": (FloorplanStage(model), (torch.randn(1, 3, sf, sf),),
+                              ["floorplan"], ["floorplan_tokens"], None),
+        "image_encoder": (ImageStage(model), (torch.randn(2, 3, si, si),),
+                          ["image"], ["image_tokens"], {"image": {0: batch}}),
+        "sequence_aggregator": (AggregatorStage(model), (torch.randn(1, 3, ki, c),),
+                                ["frame_tokens"], ["image_tokens"], {"frame_tokens": {1: frames}}),
+        "fusion": (FusionStage(model), (torch.randn(2, ki, c), torch.randn(2, kf, c)),
+                   ["image_tokens", "floorplan_tokens"], ["heatmap", "orientation", "kappa"],
+                   {"image_tokens": {0: batch}, "floorplan_tokens": {0: batch}}),
+    }
+
+
+def export_stage(name, module, args, inputs, outputs, dyn, out_dir: Path) -> Path:
+    path = out_dir / f"{name}.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        prog = torch.onnx.export(module, args, dynamo=True, opset_version=18, input_names=inputs,
+                                 output_names=outputs, dynamic_shapes=dyn, external_data=False,
+                                 verbose=False)
+        prog.save(str(path), external_data=False)
+    return path
+
+
+def check_onnxruntime(path: Path, module, args, inputs, alt_args=None) -> float:
+    """Max abs difference between onnxruntime and PyTorch on args (and alt_args,
+    which exercise other values of the symbolic dims)."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    worst = 0.0
+    for a in [args] + ([alt_args] if alt_args else []):
+        with torch.no_grad():
+            ref = module(*a)
+        ref = ref if isinstance(ref, tuple) else (ref,)
+        got = sess.run(None, {n: t.numpy() for n, t in zip(inputs, a)})
+        for r, g in zip(ref, got):
+            worst = max(worst, float(np.abs(r.numpy() - g).max()))
+    return worst
+
+
+def alt_args(name: str, model: SLoFT):
+    cfg = model.cfg
+    c, si = cfg.dim, cfg.image.size
+    kf, ki = cfg.floorplan.tokens, cfg.image.tokens
+    return {
+        "floorplan_encoder": None,
+        "image_encoder": (torch.randn(1, 3, si, si),),
+        "sequence_aggregator": (torch.randn(1, cfg.max_frames, ki, c),),
+        "fusion": (torch.randn(1, ki, c), torch.randn(1, kf, c)),
+    }[name]
+
+
+def load_model(cfg_name: str, checkpoint: str | None, seed: int) -> tuple[SLoFT, dict]:
+    torch.manual_seed(seed)
+    model = SLoFT(configs.get(cfg_name))
+    meta: dict = {"weights": "random", "seed": seed}
+    if checkpoint:
+        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        model.load_state_dict(state["model"])
+        meta = state.get("meta", {}) | {"weights": str(checkpoint)}
+    return model.eval(), meta
+
+
+def manifest_for(model: SLoFT, stages: dict, meta: dict, evaluation: dict | None, version: str) -> dict:
+    cfg = model.cfg
+    return {
+        "format_version": FORMAT_VERSION,
+        "name": cfg.name,
+        "version": version,
+        "config": cfg.to_dict(),
+        "description": "SLoFT floorplan localization: dual encoder, one-query transformer decoder, "
+                       "heatmap position head, von Mises orientation head, sequence aggregator.",
+        "dim": cfg.dim,
+        "floorplan": {"size": cfg.floorplan.size, "patch": cfg.floorplan.patch,
+                      "grid": cfg.floorplan.grid, "tokens": cfg.floorplan.tokens},
+        "image": {"size": cfg.image.size, "patch": cfg.image.patch,
+                  "grid": cfg.image.grid, "tokens": cfg.image.tokens},
+        "preprocess": {"color": "rgb", "scale": 255.0, "mean": list(cfg.mean), "std": list(cfg.std),
+                       "resize": "bilinear", "keep_aspect": True, "placement": "top_left",
+                       "pad_value": 0.0},
+        "sequence": {"max_frames": cfg.max_frames},
+        "kappa": {"activation": "sigmoid", "scale": cfg.kappa_scale, "offset": cfg.kappa_offset},
+        "heatmap": {"size": cfg.floorplan.size, "cell_center": 0.5},
+        "stages": stages,
+        "params": {k: count_params(getattr(model, a)) for k, a in
+                   [("floorplan_encoder", "floorplan_encoder"), ("image_encoder", "image_encoder"),
+                    ("sequence_aggregator", "aggregator"), ("fusion", "fusion")]},
+        "training": meta,
+        "evaluation": evaluation,
+        "fixtures": "fixtures/fixtures.json" if (stages and meta.get("fixtures")) else None,
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="tiny", choices=sorted(configs.CONFIGS))
+    ap.add_argument("--checkpoint", help="training checkpoint (.pt); random weights if absent")
+    ap.add_argument("--out", required=True, help="bundle folder to write")
+    ap.add_argument("--seed", type=int, default=0, help="seed for random weights and fixture inputs")
+    ap.add_argument("--fixtures", action="store_true", help="write parity fixtures from a test floor")
+    ap.add_argument("--evaluation", help="JSON file written by floorloc_trainer.evaluate")
+    ap.add_argument("--version", default="0.1.0")
+    ap.add_argument("--skip-check", action="store_true", help="skip the onnxruntime comparison")
+    args = ap.parse_args(argv)
+
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    model, meta = load_model(args.config, args.checkpoint, args.seed)
+    stages = {}
+    for name, (module, ex, inputs, outputs, dyn) in stage_specs(model).items():
+        t = time.time()
+        path = export_stage(name, module, ex, inputs, outputs, dyn, out)
+        diff = None if args.skip_check else check_onnxruntime(path, module, ex, inputs, alt_args(name, model))
+        stages[name] = {"file": path.name, "sha256": sha256(path), "inputs": inputs, "outputs": outputs}
+        print(f"{name}: {path.stat().st_size / 1e6:.1f} MB, exported in {time.time() - t:.1f}s, "
+              f"onnxruntime max abs diff {diff}")
+    if args.fixtures:
+        from .fixtures import write_fixtures
+
+        write_fixtures(model, out / "fixtures", seed=args.seed)
+        meta = meta | {"fixtures": True}
+    evaluation = json.loads(Path(args.evaluation).read_text()) if args.evaluation else None
+    manifest = manifest_for(model, stages, meta, evaluation, args.version)
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    print(f"wrote {out / 'manifest.json'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,104 @@
+"""The SLoFT training objective.
+
+focal heatmap loss (alpha 0.25, gamma 2) on a Gaussian target
++ von Mises negative log-likelihood on yaw
++ Laplacian smoothness on the heatmap (weight annealed to 0 over the first half)
++ (|d| - 1)^2 on the raw orientation vector.
+
+Two additions, both documented in the README: a softmax cross-entropy on the
+heatmap (the service reads the heatmap as a distribution, so its peak
+probability must be calibrated), and the von Mises term on the per-cell yaw
+at the ground-truth cell, which gives the orientation head a signal even
+while the position is still wrong.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+
+def gaussian_target(xy: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
+    """xy: [B,2] ground truth in preprocessed pixels; returns [B,1,size,size]."""
+    r = torch.arange(size, dtype=xy.dtype, device=xy.device) + 0.5
+    dx = (r[None, :] - xy[:, 0:1]) ** 2  # [B, size]
+    dy = (r[None, :] - xy[:, 1:2]) ** 2
+    return torch.exp(-(dy[:, :, None] + dx[:, None, :]) / (2.0 * sigma * sigma))[:, None]
+
+
+def focal_heatmap_loss(logits, target, valid, alpha=0.25, gamma=2.0, beta=4.0):
+    """Penalty-reduced focal loss (CornerNet/CenterNet form) with alpha weighting.
+
+    The positive is the target's peak cell; negatives near it are down-weighted
+    by (1 - target)^beta.
+    """
+    p = torch.sigmoid(logits).clamp(1e-6, 1 - 1e-6)
+    flat = target.flatten(1)
+    pos = (flat == flat.max(dim=1, keepdim=True).values).reshape_as(target).float()
+    logp, log1p = F.logsigmoid(logits), F.logsigmoid(-logits)
+    pos_loss = -alpha * (1 - p) ** gamma * logp * pos
+    neg_loss = -(1 - alpha) * (1 - target) ** beta * p ** gamma * log1p * (1 - pos) * valid
+    n = pos.flatten(1).sum(1).clamp(min=1)
+    return ((pos_loss + neg_loss).flatten(1).sum(1) / n).mean()
+
+
+def heatmap_cross_entropy(logits, target, valid):
+    """Cross-entropy between softmax(heatmap) over valid cells and the
+    normalised Gaussian target."""
+    flat = logits.flatten(1).masked_fill(valid.flatten(1) < 0.5, -1e4)
+    t = (target * valid).flatten(1)
+    t = t / t.sum(1, keepdim=True).clamp(min=1e-8)
+    return -(t * F.log_softmax(flat, dim=1)).sum(1).mean()
+
+
+def log_i0(kappa: torch.Tensor) -> torch.Tensor:
+    return torch.log(torch.special.i0e(kappa)) + kappa
+
+
+def von_mises_nll(d: torch.Tensor, kappa: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """d: [B,2] (any length; normalised here), kappa: [B], yaw: [B] radians."""
+    d = d / d.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    cos = d[..., 0] * torch.cos(yaw) + d[..., 1] * torch.sin(yaw)
+    return (-kappa * cos + math.log(2 * math.pi) + log_i0(kappa)).mean()
+
+
+def laplacian_smoothness(logits: torch.Tensor) -> torch.Tensor:
+    p = torch.sigmoid(logits)
+    k = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]], device=logits.device)
+    return (F.conv2d(F.pad(p, (1, 1, 1, 1), mode="replicate"), k[None, None]) ** 2).mean()
+
+
+def smooth_weight(step: int, total: int, w0: float) -> float:
+    """Laplacian weight annealed linearly to 0 over the first half of training."""
+    half = max(1, total // 2)
+    return w0 * max(0.0, 1.0 - step / half)
+
+
+def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, step: int,
+               total_steps: int, sigma: float, weights: dict | None = None) -> tuple[torch.Tensor, dict]:
+    w = {"focal": 1.0, "ce": 1.0, "vm": 0.5, "vm_cell": 0.5, "smooth": 1.0, "norm": 0.1} | (weights or {})
+    heat, orient, kappa, extra = out["heatmap"], out["orientation"], out["kappa"], out["extra"]
+    size = heat.shape[-1]
+    target = gaussian_target(batch["xy"], size, sigma)
+    valid = batch["valid"]
+    yaw = batch["yaw"]
+    k = kappa_offset + kappa_scale * kappa[:, 0]
+    # per-cell yaw at the ground-truth cell
+    g = int(math.isqrt(extra["d_cell"].shape[1]))
+    cell = (batch["xy"] / (size / g)).long().clamp(0, g - 1)
+    idx = cell[:, 1] * g + cell[:, 0]
+    ar = torch.arange(idx.shape[0], device=idx.device)
+    d_gt = extra["d_cell"][ar, idx]
+    k_gt = kappa_offset + kappa_scale * torch.sigmoid(extra["k_cell"][ar, idx])
+    terms = {
+        "focal": focal_heatmap_loss(heat, target, valid),
+        "ce": heatmap_cross_entropy(heat, target, valid),
+        "vm": von_mises_nll(orient, k, yaw),
+        "vm_cell": von_mises_nll(d_gt, k_gt, yaw),
+        "smooth": laplacian_smoothness(heat),
+        "norm": ((extra["d"].norm(dim=-1) - 1) ** 2).mean() + ((d_gt.norm(dim=-1) - 1) ** 2).mean(),
+    }
+    sw = smooth_weight(step, total_steps, w["smooth"])
+    loss = sum((sw if name == "smooth" else w[name]) * v for name, v in terms.items())
+    return loss, {k2: float(v.detach()) for k2, v in terms.items()}

@@ -1,0 +1,299 @@
+"""SLoFT in PyTorch: dual encoder, one-query transformer decoder, heads, and
+the sequence aggregator. Every piece is written with plain ops (matmul,
+softmax, conv, reshape) so that the ONNX export runs in tract unchanged.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .config import EncoderConfig, ModelConfig
+
+
+class Attention(nn.Module):
+    """Multi-head attention with explicit matmuls (exports to plain ONNX ops)."""
+
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0, zero_out: bool = False):
+        super().__init__()
+        assert dim % heads == 0, "dim must divide into heads"
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        self.v = nn.Linear(dim, dim)
+        self.out = nn.Linear(dim, dim)
+        self.drop = nn.Dropout(dropout)
+        if zero_out:  # start as identity inside a residual branch
+            nn.init.zeros_(self.out.weight)
+            nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        b, lq, c = x.shape
+        lk = memory.shape[1]
+        h = self.heads
+        d = c // h
+        q = self.q(x).reshape(b, lq, h, d).transpose(1, 2)
+        k = self.k(memory).reshape(b, lk, h, d).permute(0, 2, 3, 1)
+        v = self.v(memory).reshape(b, lk, h, d).transpose(1, 2)
+        att = torch.softmax(torch.matmul(q, k) * (1.0 / math.sqrt(d)), dim=-1)
+        y = torch.matmul(self.drop(att), v).transpose(1, 2).reshape(b, lq, c)
+        return self.out(y)
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim: int, ratio: float, dropout: float = 0.0, zero_out: bool = False):
+        super().__init__()
+        hidden = int(dim * ratio)
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+        self.drop = nn.Dropout(dropout)
+        if zero_out:
+            nn.init.zeros_(self.fc2.weight)
+            nn.init.zeros_(self.fc2.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.drop(F.gelu(self.fc1(x))))
+
+
+class SelfBlock(nn.Module):
+    """Pre-LN transformer encoder block (ViT and aggregator)."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float = 0.0,
+                 zero_out: bool = False, layer_scale: float | None = None):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(dim)
+        self.attn = Attention(dim, heads, dropout, zero_out)
+        self.ln2 = nn.LayerNorm(dim)
+        self.mlp = Mlp(dim, mlp_ratio, dropout, zero_out)
+        self.drop = nn.Dropout(dropout)
+        self.ls1 = nn.Parameter(torch.full((dim,), layer_scale)) if layer_scale else None
+        self.ls2 = nn.Parameter(torch.full((dim,), layer_scale)) if layer_scale else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.ln1(x)
+        a = self.attn(y, y)
+        x = x + self.drop(a * self.ls1 if self.ls1 is not None else a)
+        m = self.mlp(self.ln2(x))
+        return x + self.drop(m * self.ls2 if self.ls2 is not None else m)
+
+
+class ViTEncoder(nn.Module):
+    """DINOv2-style ViT with registers; returns the patch tokens only."""
+
+    def __init__(self, cfg: EncoderConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.patch = nn.Conv2d(3, cfg.dim, cfg.patch, stride=cfg.patch)
+        self.cls = nn.Parameter(torch.zeros(1, 1, cfg.dim))
+        self.registers = nn.Parameter(torch.zeros(1, cfg.registers, cfg.dim))
+        self.pos = nn.Parameter(torch.randn(1, 1 + cfg.tokens, cfg.dim) * 0.02)
+        self.blocks = nn.ModuleList(
+            SelfBlock(cfg.dim, cfg.heads, cfg.mlp_ratio, layer_scale=1e-5) for _ in range(cfg.depth))
+        self.norm = nn.LayerNorm(cfg.dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n = x.shape[0]
+        t = self.patch(x).flatten(2).transpose(1, 2)
+        t = torch.cat([self.cls.expand(n, -1, -1), t], dim=1) + self.pos
+        t = torch.cat([t[:, :1], self.registers.expand(n, -1, -1), t[:, 1:]], dim=1)
+        for blk in self.blocks:
+            t = blk(t)
+        return self.norm(t)[:, 1 + self.cfg.registers:]
+
+
+def conv_bn(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
+
+
+class ResBlock(nn.Module):
+    def __init__(self, c: int):
+        super().__init__()
+        self.a = conv_bn(c, c)
+        self.b = nn.Sequential(nn.Conv2d(c, c, 3, 1, 1, bias=False), nn.BatchNorm2d(c))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(x + self.b(self.a(x)))
+
+
+class CNNEncoder(nn.Module):
+    """A small residual CNN whose output grid becomes the tokens.
+
+    For the floorplan (`context=True`) two further stride-2 stages add room
+    and building-scale context, brought back to the token grid by nearest
+    upsampling: the floorplan is encoded once per building, so this cost is
+    paid at registration, not per frame.
+    """
+
+    def __init__(self, cfg: EncoderConfig, context: bool):
+        super().__init__()
+        self.cfg = cfg
+        layers: list[nn.Module] = []
+        cin = 3
+        for w in cfg.widths:
+            layers.append(conv_bn(cin, w, stride=2))
+            layers.extend(ResBlock(w) for _ in range(cfg.blocks))
+            cin = w
+        self.body = nn.Sequential(*layers)
+        self.context = context
+        if context:
+            self.down1 = nn.Sequential(conv_bn(cin, cin * 2, stride=2), ResBlock(cin * 2))
+            self.down2 = nn.Sequential(conv_bn(cin * 2, cin * 2, stride=2), ResBlock(cin * 2))
+            self.lat1 = nn.Conv2d(cin * 2, cin, 1)
+            self.lat2 = nn.Conv2d(cin * 2, cin, 1)
+            self.mix = conv_bn(cin, cin)
+        self.proj = nn.Conv2d(cin, cfg.dim, 1)
+        self.pos = nn.Parameter(torch.randn(1, cfg.tokens, cfg.dim) * 0.02)
+        self.norm = nn.LayerNorm(cfg.dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        f = self.body(x)
+        if self.context:
+            d1 = self.down1(f)
+            d2 = self.down2(d1)
+            f = f + F.interpolate(self.lat1(d1), scale_factor=2.0, mode="nearest") \
+                + F.interpolate(self.lat2(d2), scale_factor=4.0, mode="nearest")
+            f = self.mix(f)
+        t = self.proj(f).flatten(2).transpose(1, 2)
+        return self.norm(t + self.pos)
+
+
+def make_encoder(cfg: EncoderConfig, context: bool) -> nn.Module:
+    if cfg.kind == "vit":
+        return ViTEncoder(cfg)
+    if cfg.kind == "cnn":
+        return CNNEncoder(cfg, context)
+    raise ValueError(f"unknown encoder kind {cfg.kind!r}")
+
+
+class DecoderLayer(nn.Module):
+    """Pre-LN decoder layer: the query attends to image tokens, then to
+    floorplan tokens, then an FFN."""
+
+    def __init__(self, dim: int, heads: int, dropout: float):
+        super().__init__()
+        self.ln_img = nn.LayerNorm(dim)
+        self.att_img = Attention(dim, heads, dropout)
+        self.ln_plan = nn.LayerNorm(dim)
+        self.att_plan = Attention(dim, heads, dropout)
+        self.ln_ffn = nn.LayerNorm(dim)
+        self.ffn = Mlp(dim, 4.0, dropout)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, q: torch.Tensor, img: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
+        q = q + self.drop(self.att_img(self.ln_img(q), img))
+        q = q + self.drop(self.att_plan(self.ln_plan(q), plan))
+        return q + self.drop(self.ffn(self.ln_ffn(q)))
+
+
+class Fusion(nn.Module):
+    """One learnable query fused with image and floorplan tokens, then the
+    position and orientation heads.
+
+    Position head: the fused query modulates the floorplan tokens laid out on
+    their 2D grid (FiLM plus a query/token similarity channel); 3x3 conv + BN +
+    ReLU blocks run at token-grid resolution and a 1x1 conv predicts r*r
+    sub-cell logits per cell that a depth-to-space reshape lays out at full
+    floorplan resolution. This replaces bilinear upsampling, whose Resize op
+    dominated the per-frame cost in tract, with one matmul and a transpose.
+
+    Orientation head: yaw is predicted per grid cell (what the view implies
+    about heading depends on where the camera is) and read out weighted by the
+    position distribution over cells, so the answer is the yaw at the peak.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        c, ch = cfg.dim, cfg.head_channels
+        self.grid = cfg.floorplan.grid
+        self.r = cfg.floorplan.patch
+        self.query = nn.Parameter(torch.randn(1, 1, c) * 0.02)
+        self.layers = nn.ModuleList(
+            DecoderLayer(c, cfg.fusion_heads, cfg.dropout) for _ in range(cfg.fusion_layers))
+        self.ln_out = nn.LayerNorm(c)
+        self.plan_in = nn.Conv2d(c, ch, 1)
+        self.film = nn.Linear(c, 2 * ch)
+        self.sim_q = nn.Linear(c, c)
+        blocks = [conv_bn(ch + 1, ch)] + [conv_bn(ch, ch) for _ in range(cfg.head_blocks - 1)]
+        self.blocks = nn.Sequential(*blocks)
+        self.heat = nn.Conv2d(ch, self.r * self.r, 1)
+        self.yaw = nn.Conv2d(ch, 3, 1)
+
+    def forward(self, img: torch.Tensor, plan: torch.Tensor, per_cell: bool = False):
+        n = img.shape[0]
+        g, r = self.grid, self.r
+        c = plan.shape[2]
+        q = self.query.expand(n, -1, -1)
+        for layer in self.layers:
+            q = layer(q, img, plan)
+        q = self.ln_out(q)[:, 0]  # [n, c]
+        grid = plan.transpose(1, 2).reshape(n, c, g, g)
+        x = self.plan_in(grid)
+        gamma, beta = self.film(q).chunk(2, dim=1)
+        x = x * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
+        sim = torch.matmul(self.sim_q(q)[:, None, :], plan.transpose(1, 2)) * (1.0 / math.sqrt(c))
+        x = torch.cat([x, sim.reshape(n, 1, g, g)], dim=1)
+        x = self.blocks(x)
+        sub = self.heat(x)  # [n, r*r, g, g]
+        heat = sub.reshape(n, r, r, g, g).permute(0, 3, 1, 4, 2).reshape(n, 1, g * r, g * r)
+        # per-cell position weights = softmax over cells of the cell's total mass
+        cell_logit = torch.logsumexp(sub, dim=1).reshape(n, g * g)
+        w = torch.softmax(cell_logit, dim=1)[:, :, None]  # [n, g*g, 1]
+        y = self.yaw(x).reshape(n, 3, g * g).transpose(1, 2)  # [n, g*g, 3]
+        d_cell = torch.tanh(y[:, :, :2])
+        d = (w * d_cell).sum(dim=1)  # [n, 2]
+        orientation = d / torch.sqrt((d * d).sum(dim=1, keepdim=True) + 1e-8)
+        kappa = torch.sigmoid((w[:, :, 0] * y[:, :, 2]).sum(dim=1, keepdim=True))
+        if per_cell:
+            return heat, orientation, kappa, {"d": d, "d_cell": d_cell, "k_cell": y[:, :, 2]}
+        return heat, orientation, kappa
+
+
+class SequenceAggregator(nn.Module):
+    """Alternating spatial (over a frame's tokens) and temporal (over frames,
+    per token) self-attention; returns the last frame's enriched tokens.
+
+    No relative poses are known, so frames carry no order embedding except a
+    marker on the frame being localized (the last one). Residual branches
+    start at zero, so an untrained aggregator passes the last frame through.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        c = cfg.dim
+        self.target = nn.Parameter(torch.zeros(1, 1, 1, c))
+        self.spatial = nn.ModuleList(
+            SelfBlock(c, cfg.aggregator_heads, cfg.aggregator_mlp_ratio, cfg.dropout, zero_out=True)
+            for _ in range(cfg.aggregator_layers))
+        self.temporal = nn.ModuleList(
+            SelfBlock(c, cfg.aggregator_heads, cfg.aggregator_mlp_ratio, cfg.dropout, zero_out=True)
+            for _ in range(cfg.aggregator_layers))
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        b, m, k, c = frames.shape
+        x = torch.cat([frames[:, :-1], frames[:, -1:] + self.target], dim=1)
+        for sp, tp in zip(self.spatial, self.temporal):
+            x = sp(x.reshape(b * m, k, c)).reshape(b, m, k, c)
+            x = tp(x.transpose(1, 2).reshape(b * k, m, c)).reshape(b, k, m, c).transpose(1, 2)
+        return x[:, -1]
+
+
+class SLoFT(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        if cfg.floorplan.dim != cfg.dim or cfg.image.dim != cfg.dim:
+            raise ValueError("encoder dims must equal the fusion dim")
+        self.cfg = cfg
+        self.floorplan_encoder = make_encoder(cfg.floorplan, context=True)
+        self.image_encoder = make_encoder(cfg.image, context=False)
+        self.aggregator = SequenceAggregator(cfg)
+        self.fusion = Fusion(cfg)
+
+    def forward(self, image: torch.Tensor, floorplan: torch.Tensor):
+        return self.fusion(self.image_encoder(image), self.floorplan_encoder(floorplan))
+
+
+def count_params(m: nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())

@@ -1,0 +1,204 @@
+"""Train SLoFT on the synthetic world.
+
+    python -m floorloc_trainer.train --config tiny --out runs/tiny --steps 3000
+
+Deterministic from --seed (up to floating-point noise); checkpoints every
+--ckpt-every steps and at the end (runs/<name>/last.pt); --resume continues
+from a checkpoint. Runs on CPU, and unchanged on a GPU when one is present.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import pickle
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import config as configs
+from .data import Batcher, build_pool
+from .losses import total_loss
+from .model import SLoFT
+
+
+def lr_at(step: int, total: int, warmup: int, base: float, floor: float = 0.02) -> float:
+    if step < warmup:
+        return base * (step + 1) / warmup
+    p = (step - warmup) / max(1, total - warmup)
+    return base * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+def forward(model: SLoFT, batch: dict, device) -> dict:
+    plans = batch["plans"].to(device)
+    frames = batch["frames"].to(device)
+    b, m = frames.shape[:2]
+    plan_tok = model.floorplan_encoder(plans)[batch["plan_of"].to(device)]
+    img_tok = model.image_encoder(frames.reshape(b * m, *frames.shape[2:]))
+    img_tok = img_tok.reshape(b, m, *img_tok.shape[1:])
+    img = model.aggregator(img_tok) if batch.get("sequence") else img_tok[:, -1]
+    heat, orient, kappa, extra = model.fusion(img, plan_tok, per_cell=True)
+    return {"heatmap": heat, "orientation": orient, "kappa": kappa, "extra": extra}
+
+
+def load_or_build_pool(split: str, floors: int, cfg, walks: int, cache_dir: Path | None):
+    if cache_dir:
+        path = cache_dir / f"pool-{cfg.name}-{split}-{floors}x{walks}.pkl"
+        if path.exists():
+            with open(path, "rb") as f:
+                return pickle.load(f)
+    pool = build_pool(split, floors, cfg, walks=walks)
+    if cache_dir:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump(pool, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, path)
+    return pool
+
+
+@torch.no_grad()
+def quick_val(model: SLoFT, pool, cfg, device, seed: int = 1) -> dict:
+    """R@1m and median error on the last frame of one walk per val floor."""
+    model.eval()
+    errs, yerrs = [], []
+    for fs in pool:
+        plan = torch.from_numpy(fs.plan)[None].to(device)
+        from .data import frames_to_tensor
+
+        img = frames_to_tensor(fs.frames[0, -1:], cfg.image.size, cfg.mean, cfg.std).to(device)
+        heat, orient, _ = model(img, plan)
+        h = heat[0, 0].cpu().numpy()
+        h = np.where(fs.valid, h, -np.inf)
+        i, j = np.unravel_index(int(np.argmax(h)), h.shape)
+        d_px = math.hypot(j + 0.5 - fs.xy[0, -1, 0], i + 0.5 - fs.xy[0, -1, 1]) / fs.scale
+        errs.append(d_px / fs.ppm)
+        o = orient[0].cpu().numpy()
+        dy = math.atan2(o[1], o[0]) - float(fs.yaw[0, -1])
+        yerrs.append(abs(math.degrees(math.atan2(math.sin(dy), math.cos(dy)))))
+    model.train()
+    e, y = np.asarray(errs), np.asarray(yerrs)
+    return {"r_1m": float((e <= 1).mean()), "r_1m_30deg": float(((e <= 1) & (y <= 30)).mean()),
+            "median_xy_m": float(np.median(e)), "median_yaw_deg": float(np.median(y))}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="tiny", choices=sorted(configs.CONFIGS))
+    ap.add_argument("--out", default="runs/tiny")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--floors", type=int, default=800, help="training floors in the pool")
+    ap.add_argument("--walks", type=int, default=4, help="walks of 7 frames per floor")
+    ap.add_argument("--val-floors", type=int, default=60)
+    ap.add_argument("--batch-plans", type=int, default=8)
+    ap.add_argument("--frames-per-plan", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--weight-decay", type=float, default=0.05)
+    ap.add_argument("--warmup", type=int, default=150)
+    ap.add_argument("--sigma", type=float, default=2.0, help="target Gaussian sigma, plan input pixels")
+    ap.add_argument("--seq-from", type=float, default=0.6,
+                    help="fraction of training after which every other step is a sequence batch")
+    ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--ckpt-every", type=int, default=250)
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = all cores)")
+    ap.add_argument("--cache", default=".cache", help="folder for generated data pools ('' = none)")
+    ap.add_argument("--resume", help="checkpoint to resume from")
+    args = ap.parse_args(argv)
+
+    from tqdm import tqdm
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    cfg = configs.get(args.config)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = Path(args.cache) if args.cache else None
+
+    t0 = time.time()
+    train_pool = load_or_build_pool("train", args.floors, cfg, args.walks, cache)
+    val_pool = load_or_build_pool("val", args.val_floors, cfg, 1, cache)
+    gen_s = time.time() - t0
+    print(f"pools ready in {gen_s:.0f}s: {len(train_pool)} train floors, {len(val_pool)} val floors")
+
+    model = SLoFT(cfg).to(device)
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "pos" not in n]
+    no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "pos" not in n)]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.99))
+    batcher = Batcher(train_pool, cfg, seed=args.seed)
+    start, elapsed_before = 0, 0.0
+    if args.resume:
+        state = torch.load(args.resume, map_location=device, weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        batcher.rng.bit_generator.state = state["batcher_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        start, elapsed_before = state["step"], state.get("train_seconds", 0.0)
+        print(f"resumed at step {start}")
+
+    log = open(out / "log.jsonl", "a")
+    seq_start = int(args.steps * args.seq_from)
+    model.train()
+    t_train = time.time()
+    bar = tqdm(range(start, args.steps), initial=start, total=args.steps, unit="step", dynamic_ncols=True)
+    frames_done = 0
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, args.steps, args.warmup, args.lr)
+        sequence = step >= seq_start and step % 2 == 1
+        if sequence:
+            m = int(batcher.rng.integers(1, cfg.max_frames + 1))
+            batch = batcher.batch(args.batch_plans, args.frames_per_plan, seq_len=m)
+            batch["sequence"] = True
+        else:
+            batch = batcher.batch(args.batch_plans, args.frames_per_plan)
+        for k in ("xy", "yaw", "valid"):
+            batch[k] = batch[k].to(device)
+        outs = forward(model, batch, device)
+        loss, terms = total_loss(outs, batch, cfg.kappa_scale, cfg.kappa_offset, step, args.steps, args.sigma)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), 2.0)
+        opt.step()
+        frames_done += batch["frames"].shape[0] * batch["frames"].shape[1]
+        fps = frames_done / max(1e-6, time.time() - t_train)
+        bar.set_postfix(loss=f"{float(loss):.3f}", ce=f"{terms['ce']:.2f}", vm=f"{terms['vm']:.2f}",
+                        fps=f"{fps:.0f}")
+        rec = {"step": step, "loss": float(loss), "lr": opt.param_groups[0]["lr"], "grad_norm": float(gn),
+               "seq": sequence, **terms}
+        done = step + 1
+        if done % args.val_every == 0 or done == args.steps:
+            rec["val"] = quick_val(model, val_pool, cfg, device)
+            tqdm.write(f"step {done}: val {rec['val']}")
+        log.write(json.dumps(rec) + "\n")
+        if done % args.ckpt_every == 0 or done == args.steps:
+            train_seconds = elapsed_before + time.time() - t_train
+            state = {"model": model.state_dict(), "opt": opt.state_dict(), "step": done,
+                     "batcher_rng": batcher.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                     "train_seconds": train_seconds,
+                     "meta": {"config": args.config, "seed": args.seed, "steps": done,
+                              "train_floors": args.floors, "walks_per_floor": args.walks,
+                              "batch": args.batch_plans * args.frames_per_plan,
+                              "train_minutes": round(train_seconds / 60, 1),
+                              "data_minutes": round(gen_s / 60, 1),
+                              "data": f"synthetic world, train split: {args.floors} floors x {args.walks} "
+                                      f"walks x 7 frames",
+                              "args": vars(args)}}
+            tmp = out / "last.pt.tmp"
+            torch.save(state, tmp)
+            os.replace(tmp, out / "last.pt")
+    log.close()
+    print(f"trained {args.steps - start} steps in {(time.time() - t_train) / 60:.1f} min")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,65 @@
+import torch
+
+from floorloc_trainer import config
+from floorloc_trainer.model import SLoFT, count_params
+
+
+def test_tiny_shapes_follow_the_bundle_contract():
+    cfg = config.tiny()
+    m = SLoFT(cfg).eval()
+    c, kf, ki = cfg.dim, cfg.floorplan.tokens, cfg.image.tokens
+    with torch.no_grad():
+        pt = m.floorplan_encoder(torch.randn(1, 3, cfg.floorplan.size, cfg.floorplan.size))
+        it = m.image_encoder(torch.randn(3, 3, cfg.image.size, cfg.image.size))
+        agg = m.aggregator(it[None])
+        heat, orient, kappa = m.fusion(it, pt.expand(3, -1, -1))
+    assert pt.shape == (1, kf, c)
+    assert it.shape == (3, ki, c)
+    assert agg.shape == (1, ki, c)
+    assert heat.shape == (3, 1, cfg.floorplan.size, cfg.floorplan.size)
+    assert orient.shape == (3, 2) and kappa.shape == (3, 1)
+    assert torch.allclose(orient.norm(dim=1), torch.ones(3), atol=1e-4)
+    assert ((kappa > 0) & (kappa < 1)).all()
+
+
+def test_aggregator_starts_as_identity_and_accepts_one_to_seven_frames():
+    cfg = config.tiny()
+    m = SLoFT(cfg).eval()
+    for frames in (1, 4, 7):
+        x = torch.randn(1, frames, cfg.image.tokens, cfg.dim)
+        with torch.no_grad():
+            y = m.aggregator(x)
+        # only the target marker (zero at init) is added to the last frame
+        assert torch.allclose(y, x[:, -1], atol=1e-6)
+
+
+def test_aggregator_mixes_frames_once_trained():
+    cfg = config.tiny()
+    m = SLoFT(cfg).eval()
+    for p in m.aggregator.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    x = torch.randn(1, 3, cfg.image.tokens, cfg.dim)
+    x2 = x.clone()
+    x2[:, 0] += torch.randn_like(x2[:, 0])  # change an earlier frame only
+    with torch.no_grad():
+        assert not torch.allclose(m.aggregator(x), m.aggregator(x2))
+
+
+def test_depth_to_space_places_sub_cells_where_the_heatmap_says():
+    cfg = config.tiny()
+    m = SLoFT(cfg).eval()
+    g, r = cfg.floorplan.grid, cfg.floorplan.patch
+    sub = torch.zeros(1, r * r, g, g)
+    sub[0, 2 * r + 1, 5, 7] = 1.0  # sub-cell (dy=2, dx=1) of grid cell (row 5, col 7)
+    heat = sub.reshape(1, r, r, g, g).permute(0, 3, 1, 4, 2).reshape(1, 1, g * r, g * r)
+    ys, xs = torch.nonzero(heat[0, 0], as_tuple=True)
+    assert (int(ys), int(xs)) == (5 * r + 2, 7 * r + 1)
+
+
+def test_paper_config_is_the_paper_size():
+    cfg = config.paper()
+    assert (cfg.floorplan.size, cfg.image.size, cfg.floorplan.patch) == (518, 630, 14)
+    assert (cfg.floorplan.grid, cfg.image.grid) == (37, 45)
+    m = SLoFT(cfg)
+    assert 85e6 < count_params(m.image_encoder) < 88e6  # ViT-B/14
+    assert 8e6 < count_params(m.aggregator) < 10e6  # ~9M as in the paper
