@@ -1,0 +1,1 @@
+"""floorloc trainer: the SLoFT reference model, synthetic world, training, export and evaluation."""
