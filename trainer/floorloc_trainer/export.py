@@ -183,27 +183,34 @@ def main(argv=None):
     ap.add_argument("--skip-check", action="store_true", help="skip the onnxruntime comparison")
     args = ap.parse_args(argv)
 
-    torch.set_num_threads(max(1, torch.get_num_threads()))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     model, meta = load_model(args.config, args.checkpoint, args.seed)
+    evaluation = json.loads(Path(args.evaluation).read_text()) if args.evaluation else None
+    export_bundle(model, Path(args.out), meta, evaluation=evaluation, fixtures=args.fixtures,
+                  version=args.version, check=not args.skip_check, seed=args.seed)
+
+
+def export_bundle(model: SLoFT, out: Path, meta: dict, evaluation: dict | None = None, fixtures: bool = False,
+                  version: str = "0.1.0", check: bool = True, seed: int = 0) -> dict:
+    """Writes the stage files, optional fixtures and manifest.json; returns the manifest."""
+    out.mkdir(parents=True, exist_ok=True)
     stages = {}
     for name, (module, ex, inputs, outputs, dyn) in stage_specs(model).items():
         t = time.time()
         path = export_stage(name, module, ex, inputs, outputs, dyn, out)
-        diff = None if args.skip_check else check_onnxruntime(path, module, ex, inputs, alt_args(name, model))
-        stages[name] = {"file": path.name, "sha256": sha256(path), "inputs": inputs, "outputs": outputs}
+        diff = check_onnxruntime(path, module, ex, inputs, alt_args(name, model)) if check else None
+        stages[name] = {"file": path.name, "sha256": sha256(path), "inputs": inputs, "outputs": outputs,
+                        "onnxruntime_max_abs_diff": diff}
         print(f"{name}: {path.stat().st_size / 1e6:.1f} MB, exported in {time.time() - t:.1f}s, "
               f"onnxruntime max abs diff {diff}")
-    if args.fixtures:
+    if fixtures:
         from .fixtures import write_fixtures
 
-        write_fixtures(model, out / "fixtures", seed=args.seed)
+        write_fixtures(model, out / "fixtures", seed=seed)
         meta = meta | {"fixtures": True}
-    evaluation = json.loads(Path(args.evaluation).read_text()) if args.evaluation else None
-    manifest = manifest_for(model, stages, meta, evaluation, args.version)
+    manifest = manifest_for(model, stages, meta, evaluation, version)
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     print(f"wrote {out / 'manifest.json'}")
+    return manifest
 
 
 if __name__ == "__main__":

@@ -292,7 +292,10 @@ class SLoFT(nn.Module):
         self.fusion = Fusion(cfg)
 
     def forward(self, image: torch.Tensor, floorplan: torch.Tensor):
-        return self.fusion(self.image_encoder(image), self.floorplan_encoder(floorplan))
+        """image [N,3,Si,Si] against one floorplan [1,3,Sf,Sf] (or N of them)."""
+        img = self.image_encoder(image)
+        plan = self.floorplan_encoder(floorplan)
+        return self.fusion(img, plan.expand(img.shape[0], -1, -1))
 
 
 def count_params(m: nn.Module) -> int:

@@ -1,0 +1,50 @@
+"""Export round trip: every stage of the tiny model exported to ONNX runs in
+onnxruntime with the contract's names and shapes and matches PyTorch, at
+several values of the symbolic batch and frame dims."""
+import json
+
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from floorloc_trainer import config
+from floorloc_trainer.export import export_bundle, sha256
+from floorloc_trainer.model import SLoFT
+
+
+def test_tiny_bundle_round_trip(tmp_path):
+    torch.manual_seed(0)
+    model = SLoFT(config.tiny())
+    for p in model.aggregator.parameters():  # make the aggregator do something
+        torch.nn.init.normal_(p, std=0.02)
+    model.eval()
+    manifest = export_bundle(model, tmp_path, {"weights": "random"}, check=True)
+    cfg = model.cfg
+    assert set(manifest["stages"]) == {"floorplan_encoder", "image_encoder", "sequence_aggregator", "fusion"}
+    for st in manifest["stages"].values():
+        assert st["onnxruntime_max_abs_diff"] < 1e-4
+        assert sha256(tmp_path / st["file"]) == st["sha256"]
+    on_disk = json.loads((tmp_path / "manifest.json").read_text())
+    assert on_disk["floorplan"]["tokens"] == cfg.floorplan.tokens and on_disk["dim"] == cfg.dim
+
+    sess = {n: ort.InferenceSession(str(tmp_path / f"{n}.onnx")) for n in manifest["stages"]}
+    fp = np.random.default_rng(1).normal(size=(1, 3, cfg.floorplan.size, cfg.floorplan.size)).astype(np.float32)
+    (fpt,) = sess["floorplan_encoder"].run(None, {"floorplan": fp})
+    assert fpt.shape == (1, cfg.floorplan.tokens, cfg.dim)
+    for n in (1, 3):
+        img = np.random.default_rng(n).normal(size=(n, 3, cfg.image.size, cfg.image.size)).astype(np.float32)
+        (it,) = sess["image_encoder"].run(None, {"image": img})
+        heat, orient, kappa = sess["fusion"].run(None, {"image_tokens": it,
+                                                        "floorplan_tokens": np.repeat(fpt, n, axis=0)})
+        with torch.no_grad():
+            ref = model(torch.from_numpy(img), torch.from_numpy(fp))
+        assert heat.shape == (n, 1, cfg.floorplan.size, cfg.floorplan.size)
+        assert np.abs(heat - ref[0].numpy()).max() < 1e-3
+        assert np.abs(orient - ref[1].numpy()).max() < 1e-4
+    for m in (1, 7):
+        frames = np.random.default_rng(m).normal(size=(1, m, cfg.image.tokens, cfg.dim)).astype(np.float32)
+        (agg,) = sess["sequence_aggregator"].run(None, {"frame_tokens": frames})
+        with torch.no_grad():
+            ref = model.aggregator(torch.from_numpy(frames)).numpy()
+        assert agg.shape == (1, cfg.image.tokens, cfg.dim)
+        assert np.abs(agg - ref).max() < 1e-4
