@@ -77,12 +77,12 @@ def paper() -> ModelConfig:
 def tiny() -> ModelConfig:
     return ModelConfig(
         name="sloft-tiny",
-        floorplan=EncoderConfig(kind="cnn", size=192, patch=4, dim=96, widths=(32, 64), blocks=2),
-        image=EncoderConfig(kind="cnn", size=128, patch=8, dim=96, widths=(32, 64, 96), blocks=1),
+        floorplan=EncoderConfig(kind="cnn", size=192, patch=4, dim=96, widths=(24, 48), blocks=1),
+        image=EncoderConfig(kind="cnn", size=128, patch=8, dim=96, widths=(24, 48, 64), blocks=1),
         dim=96,
         fusion_layers=2,
         fusion_heads=4,
-        head_channels=48,
+        head_channels=32,
         head_blocks=2,
         aggregator_layers=1,
         aggregator_heads=4,

@@ -52,7 +52,10 @@ def make_floor_sample(seed: int, split: str, cfg: ModelConfig, walks: int, frame
     floor = world.make_floor(seed)
     rng = np.random.default_rng([seed, SPLIT_SALT[split]])
     rotation = float(rng.choice([0.0, 90.0, 180.0, 270.0]))
-    plan = world.render_plan(floor, rng, rotation_deg=rotation)
+    # plans arrive at any resolution; render them between 1x and 3x the model's
+    # input so the downscale (and what it does to labels and thin lines) varies
+    ppm = float(rng.uniform(1.0, 3.0)) * cfg.floorplan.size / max(floor.width, floor.height)
+    plan = world.render_plan(floor, rng, ppm=ppm, rotation_deg=rotation)
     sf = cfg.floorplan.size
     tensor, geo = preprocess(plan.image, sf, cfg.mean, cfg.std)
     valid = np.zeros((sf, sf), bool)
@@ -107,8 +110,8 @@ def augment_frames(x: torch.Tensor, rng: np.random.Generator, mean, std, hw: tup
     mu = img.mean(dim=(1, 2, 3), keepdim=True)
     img = ((img - mu) * contrast + mu) * bright * tint
     out = (img.clamp(0, 1) - m) / s
-    pad = x == 0  # keep the padding exactly at pad_value
-    out = out.masked_fill(pad.all(dim=1, keepdim=True), 0.0)
+    out[:, :, hw[0]:, :] = 0.0  # keep the padding exactly at pad_value
+    out[:, :, :, hw[1]:] = 0.0
     for i in range(b):
         if rng.random() < 0.3:
             hh, ww = int(rng.integers(hw[0] // 12, hw[0] // 3)), int(rng.integers(hw[1] // 12, hw[1] // 3))
@@ -117,13 +120,13 @@ def augment_frames(x: torch.Tensor, rng: np.random.Generator, mean, std, hw: tup
     return out
 
 
-def plan_affine(plan: torch.Tensor, xy: np.ndarray, yaw: np.ndarray, rng: np.random.Generator,
-                valid: np.ndarray, max_rot_deg=20.0, max_shift=0.1):
-    """Rotate (up to +-max_rot_deg) and translate (up to max_shift of the side)
-    one preprocessed plan [3,S,S]; ground truth transformed alike.
-    Returns plan, xy, yaw; if a ground-truth point would leave the valid area,
-    the sample is returned unchanged."""
-    s = plan.shape[-1]
+def plan_affine(s: int, xy: np.ndarray, yaw: np.ndarray, rng: np.random.Generator, valid: np.ndarray,
+                max_rot_deg=20.0, max_shift=0.1):
+    """Draws a rotation (up to +-max_rot_deg, counter-clockwise as displayed)
+    and translation (up to max_shift of the side) of one preprocessed plan of
+    side s, and transforms the ground truth alike. Returns (theta for
+    affine_grid, xy, yaw); theta is None (no change) if a ground-truth point
+    would leave the valid area."""
     theta = math.radians(rng.uniform(-max_rot_deg, max_rot_deg))
     t = rng.uniform(-max_shift, max_shift, 2) * s
     c = np.array([s / 2.0, s / 2.0])
@@ -135,17 +138,26 @@ def plan_affine(plan: torch.Tensor, xy: np.ndarray, yaw: np.ndarray, rng: np.ran
         ij = np.clip(new_xy.astype(int), 0, s - 1)
         ok = bool(valid[ij[..., 1], ij[..., 0]].all())
     if not ok:
-        return plan, xy, yaw
-    # inverse map for grid_sample: output pixel p comes from rot^-1 (p - c - t) + c
+        return None, xy, yaw
+    # grid_sample pulls: output pixel p comes from inv (p - c - t) + c; in
+    # normalised coords (align_corners=False) u = 2p/s - 1, pixel edges at integers
     inv = rot.T
-    a = torch.tensor(inv, dtype=torch.float32)
-    off = torch.tensor(c - inv @ (c + t), dtype=torch.float32)
-    # normalised coords (align_corners=False): u = 2p/s - 1 with pixel edges at integers
-    b = a @ torch.ones(2) + off * (2.0 / s) - 1.0
-    grid_theta = torch.cat([a, b[:, None]], dim=1)[None]
-    grid = F.affine_grid(grid_theta, (1, 3, s, s), align_corners=False)
-    out = F.grid_sample(plan[None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
-    return out, new_xy.astype(np.float32), (yaw + theta).astype(np.float32)
+    off = c - inv @ (c + t)
+    b = inv @ np.ones(2) + off * (2.0 / s) - 1.0
+    return np.concatenate([inv, b[:, None]], axis=1), new_xy.astype(np.float32), (yaw + theta).astype(np.float32)
+
+
+def warp_plans(plans: torch.Tensor, thetas: list) -> torch.Tensor:
+    """Applies the plan_affine thetas (None = identity) to [P,3,S,S] plans."""
+    idx = [i for i, th in enumerate(thetas) if th is not None]
+    if not idx:
+        return plans
+    th = torch.tensor(np.stack([thetas[i] for i in idx]), dtype=torch.float32)
+    sub = plans[idx]
+    grid = F.affine_grid(th, list(sub.shape), align_corners=False)
+    out = plans.clone()
+    out[idx] = F.grid_sample(sub, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out
 
 
 class Batcher:
@@ -160,7 +172,7 @@ class Batcher:
         with the seq_len - 1 frames before it in its walk."""
         cfg, rng = self.cfg, self.rng
         idx = rng.choice(len(self.pool), plans, replace=False)
-        plan_t, valid_t, frames, xy, yaw, plan_of = [], [], [], [], [], []
+        plan_t, valid_t, frames, xy, yaw, plan_of, thetas = [], [], [], [], [], [], []
         for pi, i in enumerate(idx):
             fs = self.pool[i]
             n_walks, n_t = fs.xy.shape[:2]
@@ -168,11 +180,12 @@ class Batcher:
             t = rng.integers(seq_len - 1, n_t, frames_per_plan)
             sel_xy = fs.xy[w, t]
             sel_yaw = fs.yaw[w, t]
-            p = torch.from_numpy(fs.plan)
+            theta = None
             if self.augment and rng.random() < 0.8:
-                p, sel_xy, sel_yaw = plan_affine(p, sel_xy, sel_yaw, rng, fs.valid)
-            plan_t.append(p)
-            valid_t.append(torch.from_numpy(fs.valid))
+                theta, sel_xy, sel_yaw = plan_affine(fs.plan.shape[-1], sel_xy, sel_yaw, rng, fs.valid)
+            plan_t.append(fs.plan)
+            thetas.append(theta)
+            valid_t.append(fs.valid)
             for k in range(frames_per_plan):
                 frames.append(fs.frames[w[k], t[k] - seq_len + 1: t[k] + 1])
                 plan_of.append(pi)
@@ -187,10 +200,10 @@ class Batcher:
             f = augment_frames(f, rng, cfg.mean, cfg.std, hw)
         plan_of = torch.tensor(plan_of)
         return {
-            "plans": torch.stack(plan_t),
+            "plans": warp_plans(torch.from_numpy(np.stack(plan_t)), thetas),
             "plan_of": plan_of,
             "frames": f.reshape(b, m, *f.shape[1:]),
             "xy": torch.from_numpy(np.concatenate(xy)).float(),
             "yaw": torch.from_numpy(np.concatenate(yaw)).float(),
-            "valid": torch.stack(valid_t)[plan_of][:, None].float(),
+            "valid": torch.from_numpy(np.stack(valid_t)[plan_of.numpy()][:, None].astype(np.float32)),
         }

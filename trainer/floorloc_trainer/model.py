@@ -182,9 +182,15 @@ class DecoderLayer(nn.Module):
         self.ffn = Mlp(dim, 4.0, dropout)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, q: torch.Tensor, img: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
+    def forward(self, q: torch.Tensor, img: torch.Tensor, plan: torch.Tensor, repeat: int = 1) -> torch.Tensor:
+        """repeat (training only): plan holds each distinct floorplan once and
+        `repeat` consecutive query rows share it; their single queries then
+        attend to it together as `repeat` query rows, which is the same
+        computation without copying the floorplan tokens."""
         q = q + self.drop(self.att_img(self.ln_img(q), img))
-        q = q + self.drop(self.att_plan(self.ln_plan(q), plan))
+        n, _, c = q.shape
+        a = self.att_plan(self.ln_plan(q).reshape(n // repeat, repeat, c), plan)
+        q = q + self.drop(a.reshape(n, 1, c))
         return q + self.drop(self.ffn(self.ln_ffn(q)))
 
 
@@ -220,20 +226,27 @@ class Fusion(nn.Module):
         self.blocks = nn.Sequential(*blocks)
         self.heat = nn.Conv2d(ch, self.r * self.r, 1)
         self.yaw = nn.Conv2d(ch, 3, 1)
+        # priors: a peak probability of ~1 % per cell before training (focal
+        # loss practice) and a vague yaw (kappa ~ 1)
+        nn.init.constant_(self.heat.bias, -4.6)
+        with torch.no_grad():
+            self.yaw.bias[2] = math.log(1.0 / (cfg.kappa_scale - 1.0))
 
-    def forward(self, img: torch.Tensor, plan: torch.Tensor, per_cell: bool = False):
+    def forward(self, img: torch.Tensor, plan: torch.Tensor, per_cell: bool = False, repeat: int = 1):
+        """repeat (training only): plan holds each distinct floorplan once and
+        each is used by `repeat` consecutive rows of img."""
         n = img.shape[0]
         g, r = self.grid, self.r
-        c = plan.shape[2]
+        p, _, c = plan.shape
         q = self.query.expand(n, -1, -1)
         for layer in self.layers:
-            q = layer(q, img, plan)
+            q = layer(q, img, plan, repeat)
         q = self.ln_out(q)[:, 0]  # [n, c]
-        grid = plan.transpose(1, 2).reshape(n, c, g, g)
-        x = self.plan_in(grid)
+        x = self.plan_in(plan.transpose(1, 2).reshape(p, c, g, g))
         gamma, beta = self.film(q).chunk(2, dim=1)
+        x = x[:, None].expand(p, repeat, *x.shape[1:]).reshape(n, *x.shape[1:])
         x = x * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
-        sim = torch.matmul(self.sim_q(q)[:, None, :], plan.transpose(1, 2)) * (1.0 / math.sqrt(c))
+        sim = torch.matmul(self.sim_q(q).reshape(p, repeat, c), plan.transpose(1, 2)) * (1.0 / math.sqrt(c))
         x = torch.cat([x, sim.reshape(n, 1, g, g)], dim=1)
         x = self.blocks(x)
         sub = self.heat(x)  # [n, r*r, g, g]

@@ -37,11 +37,11 @@ def forward(model: SLoFT, batch: dict, device) -> dict:
     plans = batch["plans"].to(device)
     frames = batch["frames"].to(device)
     b, m = frames.shape[:2]
-    plan_tok = model.floorplan_encoder(plans)[batch["plan_of"].to(device)]
+    plan_tok = model.floorplan_encoder(plans)
     img_tok = model.image_encoder(frames.reshape(b * m, *frames.shape[2:]))
     img_tok = img_tok.reshape(b, m, *img_tok.shape[1:])
     img = model.aggregator(img_tok) if batch.get("sequence") else img_tok[:, -1]
-    heat, orient, kappa, extra = model.fusion(img, plan_tok, per_cell=True)
+    heat, orient, kappa, extra = model.fusion(img, plan_tok, per_cell=True, repeat=b // plans.shape[0])
     return {"heatmap": heat, "orientation": orient, "kappa": kappa, "extra": extra}
 
 

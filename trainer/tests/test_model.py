@@ -63,3 +63,15 @@ def test_paper_config_is_the_paper_size():
     m = SLoFT(cfg)
     assert 85e6 < count_params(m.image_encoder) < 88e6  # ViT-B/14
     assert 8e6 < count_params(m.aggregator) < 10e6  # ~9M as in the paper
+
+
+def test_shared_floorplan_training_path_equals_the_exported_path():
+    cfg = config.tiny()
+    m = SLoFT(cfg).eval()
+    plans = torch.randn(2, cfg.floorplan.tokens, cfg.dim)
+    img = torch.randn(6, cfg.image.tokens, cfg.dim)
+    with torch.no_grad():
+        a = m.fusion(img, plans.repeat_interleave(3, dim=0))
+        b = m.fusion(img, plans, repeat=3)
+    for x, y in zip(a, b):
+        assert torch.allclose(x, y, atol=1e-5)

@@ -1,0 +1,46 @@
+"""Training samples: ground truth stays attached to the right pixels through
+augmentation, and the plan ground truth agrees with the world's conventions."""
+import math
+
+import numpy as np
+import torch
+
+from floorloc_trainer import config
+from floorloc_trainer.data import plan_affine, warp_plans
+
+
+def test_plan_augmentation_moves_labels_with_the_pixels():
+    s = 64
+    plan = torch.zeros(1, 3, s, s)
+    xy = np.array([[20.5, 30.5]])
+    plan[0, :, 30, 20] = 10.0  # a marker on the ground-truth cell
+    valid = np.ones((s, s), bool)
+    rng = np.random.default_rng(3)
+    theta, new_xy, new_yaw = plan_affine(s, xy, np.array([0.5]), rng, valid, max_rot_deg=20, max_shift=0.1)
+    assert theta is not None
+    out = warp_plans(plan, [theta])
+    i, j = divmod(int(out[0, 0].argmax()), s)
+    assert math.hypot(j + 0.5 - new_xy[0, 0], i + 0.5 - new_xy[0, 1]) < 1.0
+    # yaw follows the rotation: a direction marker two pixels along the yaw lands along the new yaw
+    angle = float(new_yaw[0] - 0.5)
+    c = np.array([s / 2, s / 2])
+    rot = np.array([[math.cos(angle), math.sin(angle)], [-math.sin(angle), math.cos(angle)]])
+    d0 = np.array([math.cos(0.5), -math.sin(0.5)])  # pixel direction of yaw 0.5
+    d1 = rot @ d0
+    assert np.allclose(d1, [math.cos(new_yaw[0]), -math.sin(new_yaw[0])], atol=1e-6)
+    assert np.allclose((xy - c) @ rot.T + c, new_xy, atol=3.3 * 2)  # up to the translation
+
+
+def test_plan_augmentation_refuses_to_push_labels_into_padding():
+    s = 64
+    valid = np.zeros((s, s), bool)
+    valid[:, :3] = True  # a thin valid strip: almost any move leaves it
+    xy = np.array([[1.5, 32.0]])
+    refused = sum(plan_affine(s, xy, np.zeros(1), np.random.default_rng(k), valid)[0] is None for k in range(20))
+    assert refused >= 10
+
+
+def test_config_token_grids_divide_the_inputs():
+    for cfg in (config.tiny(), config.paper()):
+        for enc in (cfg.floorplan, cfg.image):
+            assert enc.size % enc.patch == 0
