@@ -22,7 +22,7 @@ class EncoderConfig:
     mlp_ratio: float = 4.0
     # CNN only: channels of each stride-2 stage; the token stride is 2**len(widths)
     widths: tuple[int, ...] = ()
-    blocks: int = 1  # residual blocks per CNN stage
+    blocks: tuple[int, ...] = ()  # residual blocks per CNN stage
 
     @property
     def grid(self) -> int:
@@ -77,8 +77,8 @@ def paper() -> ModelConfig:
 def tiny() -> ModelConfig:
     return ModelConfig(
         name="sloft-tiny",
-        floorplan=EncoderConfig(kind="cnn", size=192, patch=4, dim=96, widths=(24, 48), blocks=1),
-        image=EncoderConfig(kind="cnn", size=128, patch=8, dim=96, widths=(24, 48, 64), blocks=1),
+        floorplan=EncoderConfig(kind="cnn", size=192, patch=4, dim=96, widths=(24, 48), blocks=(1, 1)),
+        image=EncoderConfig(kind="cnn", size=128, patch=8, dim=96, widths=(24, 48, 64), blocks=(0, 1, 1)),
         dim=96,
         fusion_layers=2,
         fusion_heads=4,

@@ -132,9 +132,9 @@ class CNNEncoder(nn.Module):
         self.cfg = cfg
         layers: list[nn.Module] = []
         cin = 3
-        for w in cfg.widths:
+        for w, n in zip(cfg.widths, cfg.blocks):
             layers.append(conv_bn(cin, w, stride=2))
-            layers.extend(ResBlock(w) for _ in range(cfg.blocks))
+            layers.extend(ResBlock(w) for _ in range(n))
             cin = w
         self.body = nn.Sequential(*layers)
         self.context = context

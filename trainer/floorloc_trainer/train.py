@@ -95,8 +95,8 @@ def main(argv=None):
     ap.add_argument("--floors", type=int, default=800, help="training floors in the pool")
     ap.add_argument("--walks", type=int, default=4, help="walks of 7 frames per floor")
     ap.add_argument("--val-floors", type=int, default=60)
-    ap.add_argument("--batch-plans", type=int, default=8)
-    ap.add_argument("--frames-per-plan", type=int, default=4)
+    ap.add_argument("--batch-plans", type=int, default=4)
+    ap.add_argument("--frames-per-plan", type=int, default=8)
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--weight-decay", type=float, default=0.05)
     ap.add_argument("--warmup", type=int, default=150)
@@ -105,7 +105,8 @@ def main(argv=None):
                     help="fraction of training after which every other step is a sequence batch")
     ap.add_argument("--val-every", type=int, default=250)
     ap.add_argument("--ckpt-every", type=int, default=250)
-    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = all cores)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch CPU threads (0 = all cores; 1 leaves a core to the rest of the machine)")
     ap.add_argument("--cache", default=".cache", help="folder for generated data pools ('' = none)")
     ap.add_argument("--resume", help="checkpoint to resume from")
     args = ap.parse_args(argv)
@@ -157,7 +158,8 @@ def main(argv=None):
         sequence = step >= seq_start and step % 2 == 1
         if sequence:
             m = int(batcher.rng.integers(1, cfg.max_frames + 1))
-            batch = batcher.batch(args.batch_plans, args.frames_per_plan, seq_len=m)
+            # each target brings m frames: fewer targets keep the step cost level
+            batch = batcher.batch(args.batch_plans, max(1, args.frames_per_plan // 4), seq_len=m)
             batch["sequence"] = True
         else:
             batch = batcher.batch(args.batch_plans, args.frames_per_plan)
@@ -171,9 +173,9 @@ def main(argv=None):
         opt.step()
         frames_done += batch["frames"].shape[0] * batch["frames"].shape[1]
         fps = frames_done / max(1e-6, time.time() - t_train)
-        bar.set_postfix(loss=f"{float(loss):.3f}", ce=f"{terms['ce']:.2f}", vm=f"{terms['vm']:.2f}",
+        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", ce=f"{terms['ce']:.2f}", vm=f"{terms['vm']:.2f}",
                         fps=f"{fps:.0f}")
-        rec = {"step": step, "loss": float(loss), "lr": opt.param_groups[0]["lr"], "grad_norm": float(gn),
+        rec = {"step": step, "loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"], "grad_norm": float(gn),
                "seq": sequence, **terms}
         done = step + 1
         if done % args.val_every == 0 or done == args.steps:
