@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Reproduces models/sloft-tiny/ from nothing: generate the synthetic world,
+# train (seed 0), evaluate on the test floors, export with fixtures.
+# About 75 minutes on 2 CPU cores; deterministic up to floating-point noise.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup-python.sh
+cd trainer
+PY=../.venv/bin/python
+STEPS="${STEPS:-2400}"
+$PY -m floorloc_trainer.train --config tiny --out runs/tiny --steps "$STEPS" --seed 0
+$PY -m floorloc_trainer.evaluate --config tiny --checkpoint runs/tiny/last.pt --out runs/tiny/eval.json
+rm -rf ../models/sloft-tiny
+$PY -m floorloc_trainer.export --config tiny --checkpoint runs/tiny/last.pt --evaluation runs/tiny/eval.json \
+  --fixtures --out ../models/sloft-tiny
