@@ -1,0 +1,254 @@
+//! Closed loop (workers with one request outstanding each) and open loop
+//! (sends planned at a fixed rate whatever the answers), for unary calls
+//! and for streams. Every loop stops at the request count or the deadline,
+//! whichever comes first.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use tokio::sync::mpsc;
+use tokio::task::JoinSet;
+
+use crate::args::{Mode, Plan};
+use crate::client::{client_timeout, Client, Frames, Live};
+use crate::stats::{Outcome, Recorder};
+
+/// What the workers share: the recorder and the counters the progress line
+/// reads.
+#[derive(Default)]
+pub struct Shared {
+    pub rec: Mutex<Recorder>,
+    pub in_flight: AtomicUsize,
+}
+
+impl Shared {
+    fn record(&self, o: Outcome) {
+        self.rec.lock().unwrap_or_else(|p| p.into_inner()).record(o);
+        self.in_flight.fetch_sub(1, Ordering::Relaxed);
+    }
+
+    fn skip(&self) {
+        self.rec.lock().unwrap_or_else(|p| p.into_inner()).client_skipped += 1;
+    }
+}
+
+/// Hands out request slots until the count or the deadline is reached.
+struct Budget {
+    taken: AtomicU64,
+    limit: Option<u64>,
+    deadline: Instant,
+}
+
+impl Budget {
+    fn take(&self) -> bool {
+        if Instant::now() >= self.deadline {
+            return false;
+        }
+        let n = self.taken.fetch_add(1, Ordering::Relaxed);
+        self.limit.is_none_or(|l| n < l)
+    }
+}
+
+/// Runs the measured phase; returns when every request has finished.
+pub async fn run(plan: &Plan, clients: Vec<Client>, frames: Frames, shared: Arc<Shared>) -> Duration {
+    let start = Instant::now();
+    let deadline = start + plan.duration;
+    let mut set = JoinSet::new();
+    match plan.rate {
+        None => {
+            let budget = Arc::new(Budget { taken: AtomicU64::new(0), limit: plan.requests, deadline });
+            for w in 0..plan.concurrency {
+                let client = clients[w % clients.len()].clone();
+                let (budget, frames, shared) = (budget.clone(), frames.clone(), shared.clone());
+                // Sequence streams walk the frames in order from the first.
+                let first = if plan.mode == Mode::Sequence { 0 } else { w };
+                match plan.mode {
+                    Mode::Unary => set.spawn(closed_unary(client, budget, frames, shared, first)),
+                    Mode::Stream | Mode::Sequence => set.spawn(closed_stream(client, budget, frames, shared, first)),
+                };
+            }
+        }
+        Some(rate) => {
+            let period = Duration::from_secs_f64(1.0 / rate);
+            match plan.mode {
+                Mode::Unary => open_unary(plan, &clients, &frames, &shared, &mut set, start, period).await,
+                Mode::Stream | Mode::Sequence => {
+                    open_streams(plan, &clients, &frames, &shared, &mut set, start, period).await
+                }
+            }
+        }
+    }
+    while set.join_next().await.is_some() {}
+    start.elapsed()
+}
+
+async fn closed_unary(mut client: Client, budget: Arc<Budget>, frames: Frames, shared: Arc<Shared>, mut i: usize) {
+    while budget.take() {
+        shared.in_flight.fetch_add(1, Ordering::Relaxed);
+        let o = client.unary(frames[i % frames.len()].clone(), Instant::now()).await;
+        shared.record(o);
+        i += 1;
+    }
+}
+
+async fn closed_stream(mut client: Client, budget: Arc<Budget>, frames: Frames, shared: Arc<Shared>, mut i: usize) {
+    let mut live: Option<Live> = None;
+    while budget.take() {
+        shared.in_flight.fetch_add(1, Ordering::Relaxed);
+        let since = Instant::now();
+        let stream = match live.as_mut() {
+            Some(l) => l,
+            None => match client.open_stream(1).await {
+                Ok(l) => live.insert(l),
+                Err(status) => {
+                    shared.record(Live::outcome(Err(status), since).0);
+                    continue;
+                }
+            },
+        };
+        let (o, usable) = stream.frame(frames[i % frames.len()].clone(), client.timeout).await;
+        shared.record(o);
+        if !usable {
+            live = None;
+        }
+        i += 1;
+    }
+}
+
+/// The planned send times: `start + k * period` up to the count or deadline.
+fn planned(plan: &Plan, start: Instant, period: Duration) -> impl Iterator<Item = Instant> {
+    let deadline = start + plan.duration;
+    let limit = plan.requests.unwrap_or(u64::MAX);
+    (0..limit).map(move |k| start + period.mul_f64(k as f64)).take_while(move |&t| t < deadline)
+}
+
+async fn open_unary(
+    plan: &Plan,
+    clients: &[Client],
+    frames: &Frames,
+    shared: &Arc<Shared>,
+    set: &mut JoinSet<()>,
+    start: Instant,
+    period: Duration,
+) {
+    for (k, t) in planned(plan, start, period).enumerate() {
+        tokio::time::sleep_until(t.into()).await;
+        while set.try_join_next().is_some() {}
+        if shared.in_flight.load(Ordering::Relaxed) >= plan.max_in_flight {
+            shared.skip();
+            continue;
+        }
+        shared.in_flight.fetch_add(1, Ordering::Relaxed);
+        let mut client = clients[k % clients.len()].clone();
+        let image = frames[k % frames.len()].clone();
+        let shared = shared.clone();
+        set.spawn(async move {
+            let o = client.unary(image, t).await;
+            shared.record(o);
+        });
+    }
+}
+
+async fn open_streams(
+    plan: &Plan,
+    clients: &[Client],
+    frames: &Frames,
+    shared: &Arc<Shared>,
+    set: &mut JoinSet<()>,
+    start: Instant,
+    period: Duration,
+) {
+    let depth = plan.max_in_flight.div_ceil(plan.concurrency);
+    let mut senders = Vec::with_capacity(plan.concurrency);
+    for w in 0..plan.concurrency {
+        let (tx, rx) = mpsc::channel(depth);
+        senders.push(tx);
+        let client = clients[w % clients.len()].clone();
+        set.spawn(open_stream_worker(client, frames.clone(), rx, shared.clone(), depth));
+    }
+    for (k, t) in planned(plan, start, period).enumerate() {
+        tokio::time::sleep_until(t.into()).await;
+        if shared.in_flight.load(Ordering::Relaxed) >= plan.max_in_flight {
+            shared.skip();
+            continue;
+        }
+        shared.in_flight.fetch_add(1, Ordering::Relaxed);
+        if senders[k % senders.len()].try_send(t).is_err() {
+            shared.in_flight.fetch_sub(1, Ordering::Relaxed);
+            shared.skip();
+        }
+    }
+}
+
+async fn next_answer(live: Option<&mut Live>) -> Result<Option<crate::proto::LocalizeStreamResponse>, tonic::Status> {
+    match live {
+        Some(l) => l.answers.message().await,
+        None => std::future::pending().await,
+    }
+}
+
+/// One stream of an open loop: sends each planned frame at its time without
+/// waiting for earlier answers, and matches answers to send times in order
+/// (the server answers a stream's frames in order). A failed stream fails
+/// every frame outstanding on it and is reopened for the next.
+async fn open_stream_worker(
+    mut client: Client,
+    frames: Frames,
+    mut plans: mpsc::Receiver<Instant>,
+    shared: Arc<Shared>,
+    depth: usize,
+) {
+    let mut pending: VecDeque<Instant> = VecDeque::new();
+    let mut live: Option<Live> = None;
+    let mut i = 0usize;
+    let mut closed = false;
+    let far = Instant::now() + Duration::from_secs(86_400);
+    while !(closed && pending.is_empty()) {
+        let head_deadline = pending.front().map_or(far, |&t| t + client.timeout);
+        let fail_all = |pending: &mut VecDeque<Instant>, o: &Outcome| {
+            for t in pending.drain(..) {
+                shared.record(Outcome { latency: t.elapsed(), ..o.clone() });
+            }
+        };
+        tokio::select! {
+            p = plans.recv(), if !closed => {
+                let Some(t) = p else { closed = true; continue };
+                if live.is_none() {
+                    match client.open_stream(depth).await {
+                        Ok(l) => live = Some(l),
+                        Err(status) => {
+                            shared.record(Live::outcome(Err(status), t).0);
+                            continue;
+                        }
+                    }
+                }
+                pending.push_back(t);
+                let sent = match live.as_ref() {
+                    Some(l) => l.send(frames[i % frames.len()].clone()).await,
+                    None => false,
+                };
+                i += 1;
+                if !sent {
+                    fail_all(&mut pending, &Live::outcome(Ok(None), t).0);
+                    live = None;
+                }
+            }
+            answer = next_answer(live.as_mut()), if !pending.is_empty() => {
+                let t = pending.pop_front().unwrap_or_else(Instant::now);
+                let (o, usable) = Live::outcome(answer, t);
+                if !usable {
+                    fail_all(&mut pending, &o);
+                    live = None;
+                }
+                shared.record(o);
+            }
+            () = tokio::time::sleep_until(head_deadline.into()), if !pending.is_empty() => {
+                let o = client_timeout(head_deadline - client.timeout);
+                fail_all(&mut pending, &o);
+                live = None;
+            }
+        }
+    }
+}
