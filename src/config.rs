@@ -1,0 +1,235 @@
+//! The server's one configuration: command-line flags, each also settable
+//! by an environment variable. Checked as a whole before any port is bound.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Args, ValueEnum};
+
+use crate::engine::decode::ImageLimits;
+use crate::engine::postprocess::PostParams;
+
+const MIB: usize = 1 << 20;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct Config {
+    /// gRPC address. Use 0.0.0.0:50051 to serve other machines.
+    #[arg(long, env = "FLOORLOC_LISTEN", default_value = "127.0.0.1:50051")]
+    pub listen: SocketAddr,
+
+    /// Prometheus /metrics address (plain HTTP, separate from gRPC so it can
+    /// stay private to the cluster).
+    #[arg(long, env = "FLOORLOC_METRICS_LISTEN", default_value = "127.0.0.1:9464")]
+    pub metrics_listen: SocketAddr,
+
+    /// Where floorplans, their images and their encoded tokens are kept.
+    /// Survives restarts; a restart on the same directory is warm.
+    #[arg(long, env = "FLOORLOC_DATA_DIR", default_value = "./data")]
+    pub data_dir: PathBuf,
+
+    /// Model bundle folder (manifest.json + one ONNX file per stage).
+    #[arg(long, env = "FLOORLOC_MODEL", default_value = "models/sloft-tiny")]
+    pub model: PathBuf,
+
+    /// Inference threads. Each runs one frame (or batch) at a time on one
+    /// core; default: the number of cores.
+    #[arg(long, env = "FLOORLOC_WORKERS")]
+    pub workers: Option<usize>,
+
+    /// Frames that may wait for a worker beyond those running. Past it,
+    /// requests are refused at once with RESOURCE_EXHAUSTED: a longer queue
+    /// only trades refusals for latency.
+    #[arg(long, env = "FLOORLOC_QUEUE_CAPACITY", default_value_t = 16)]
+    pub queue_capacity: usize,
+
+    /// Most queued frames one worker runs together (1 = no batching).
+    #[arg(long, env = "FLOORLOC_MAX_BATCH", default_value_t = 1)]
+    pub max_batch: usize,
+
+    /// Memory for cached floorplan tokens, in MiB (the tiny model needs
+    /// under 1 MiB per floorplan, the paper-size one about 4 MiB).
+    #[arg(long, env = "FLOORLOC_CACHE_MIB", default_value_t = 512)]
+    pub cache_mib: usize,
+
+    /// Load persisted tokens of every floorplan into memory at start (up
+    /// to the cache size), so the first frame after a restart is warm.
+    #[arg(long, env = "FLOORLOC_PRELOAD_TOKENS", default_value_t = true, action = clap::ArgAction::Set)]
+    pub preload_tokens: bool,
+
+    /// Largest floorplan upload, in MiB.
+    #[arg(long, env = "FLOORLOC_MAX_FLOORPLAN_MIB", default_value_t = 32)]
+    pub max_floorplan_mib: usize,
+
+    /// Largest floorplan side, in pixels (checked from the header, before decoding).
+    #[arg(long, env = "FLOORLOC_MAX_FLOORPLAN_SIDE", default_value_t = 16384)]
+    pub max_floorplan_side: u32,
+
+    /// Largest floorplan, in megapixels.
+    #[arg(long, env = "FLOORLOC_MAX_FLOORPLAN_MEGAPIXELS", default_value_t = 100)]
+    pub max_floorplan_megapixels: u64,
+
+    /// Largest camera frame, in MiB.
+    #[arg(long, env = "FLOORLOC_MAX_FRAME_MIB", default_value_t = 8)]
+    pub max_frame_mib: usize,
+
+    /// Largest frame side, in pixels.
+    #[arg(long, env = "FLOORLOC_MAX_FRAME_SIDE", default_value_t = 8192)]
+    pub max_frame_side: u32,
+
+    /// Largest frame, in megapixels.
+    #[arg(long, env = "FLOORLOC_MAX_FRAME_MEGAPIXELS", default_value_t = 40)]
+    pub max_frame_megapixels: u64,
+
+    /// Open LocalizeStream streams at most. A SEQUENCE stream holds up to
+    /// seven frames of tokens (about 0.7 MiB on the tiny model, 43 MiB on
+    /// the paper-size one).
+    #[arg(long, env = "FLOORLOC_MAX_SESSIONS", default_value_t = 256)]
+    pub max_sessions: usize,
+
+    /// Two heatmap peaks closer than this (meters) count as one.
+    #[arg(long, env = "FLOORLOC_SUPPRESSION_RADIUS_M", default_value_t = 2.0)]
+    pub suppression_radius_m: f64,
+
+    /// An answer is ambiguous when its second distinct peak holds at least
+    /// this fraction of the first peak's mass.
+    #[arg(long, env = "FLOORLOC_AMBIGUITY_RATIO", default_value_t = 0.5)]
+    pub ambiguity_ratio: f64,
+
+    /// File of API tokens, one per line: `<token> <tenant> <admin|client>`
+    /// (admin may also put and delete floorplans). Without it every caller is
+    /// admin of the tenant "default".
+    #[arg(long, env = "FLOORLOC_AUTH_TOKENS_FILE")]
+    pub auth_tokens_file: Option<PathBuf>,
+
+    /// At start, register <demo-dir>/floorplan.png as building "demo", floor
+    /// "1" of the default tenant, unless it is already there.
+    #[arg(long, env = "FLOORLOC_DEMO")]
+    pub demo: bool,
+
+    /// Folder of the demo floorplan (floorplan.png + floorplan.json with its
+    /// pixels_per_meter).
+    #[arg(long, env = "FLOORLOC_DEMO_DIR", default_value = "examples/demo")]
+    pub demo_dir: PathBuf,
+
+    /// On SIGTERM, how long in-flight requests may finish, in seconds.
+    #[arg(long, env = "FLOORLOC_SHUTDOWN_GRACE_SECS", default_value_t = 10.0)]
+    pub shutdown_grace_secs: f64,
+
+    /// Log format on stderr.
+    #[arg(long, env = "FLOORLOC_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("invalid configuration: {0}")]
+pub struct ConfigError(pub String);
+
+impl Config {
+    /// All defaults, with a model and data directory: handy for tests.
+    pub fn for_paths(model: impl Into<PathBuf>, data_dir: impl Into<PathBuf>) -> Self {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            config: Config,
+        }
+        let mut config = Wrapper::parse_from(["floorloc"]).config;
+        config.model = model.into();
+        config.data_dir = data_dir.into();
+        config
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let fail = |m: &str| Err(ConfigError(m.to_string()));
+        if self.workers == Some(0) {
+            return fail("--workers must be at least 1");
+        }
+        if !(1..=256).contains(&self.max_batch) {
+            return fail("--max-batch must be 1..=256");
+        }
+        if self.max_floorplan_mib == 0 || self.max_frame_mib == 0 || self.max_floorplan_mib > 1024 || self.max_frame_mib > 1024 {
+            return fail("--max-floorplan-mib and --max-frame-mib must be 1..=1024");
+        }
+        if self.max_floorplan_side == 0 || self.max_frame_side == 0 {
+            return fail("--max-floorplan-side and --max-frame-side must be > 0");
+        }
+        if !(self.suppression_radius_m.is_finite() && self.suppression_radius_m > 0.0) {
+            return fail("--suppression-radius-m must be > 0");
+        }
+        if !(self.ambiguity_ratio > 0.0 && self.ambiguity_ratio <= 1.0) {
+            return fail("--ambiguity-ratio must be in (0, 1]");
+        }
+        if !(self.shutdown_grace_secs.is_finite() && self.shutdown_grace_secs >= 0.0) {
+            return fail("--shutdown-grace-secs must be >= 0");
+        }
+        if !self.model.join("manifest.json").is_file() {
+            return Err(ConfigError(format!("--model {}: no manifest.json there", self.model.display())));
+        }
+        Ok(())
+    }
+
+    pub fn workers(&self) -> usize {
+        self.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+    }
+
+    pub fn floorplan_limits(&self) -> ImageLimits {
+        ImageLimits {
+            max_bytes: self.max_floorplan_mib * MIB,
+            max_side: self.max_floorplan_side,
+            max_pixels: self.max_floorplan_megapixels * 1_000_000,
+        }
+    }
+
+    pub fn frame_limits(&self) -> ImageLimits {
+        ImageLimits {
+            max_bytes: self.max_frame_mib * MIB,
+            max_side: self.max_frame_side,
+            max_pixels: self.max_frame_megapixels * 1_000_000,
+        }
+    }
+
+    pub fn post_params(&self) -> PostParams {
+        PostParams { suppression_radius_m: self.suppression_radius_m, ambiguity_ratio: self.ambiguity_ratio }
+    }
+
+    pub fn shutdown_grace(&self) -> Duration {
+        Duration::from_secs_f64(self.shutdown_grace_secs)
+    }
+
+    pub fn cache_bytes(&self) -> usize {
+        self.cache_mib.saturating_mul(MIB)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_match_the_documented_ones() {
+        let c = Config::for_paths("m", "d");
+        assert_eq!(c.listen.to_string(), "127.0.0.1:50051");
+        assert_eq!(c.metrics_listen.to_string(), "127.0.0.1:9464");
+        assert_eq!(c.queue_capacity, 16);
+        assert!(c.preload_tokens);
+        assert_eq!(c.frame_limits().max_bytes, 8 * MIB);
+    }
+
+    #[test]
+    fn validation_names_the_flag() {
+        let mut c = Config::for_paths("/nonexistent", "d");
+        assert!(c.validate().unwrap_err().to_string().contains("--model"));
+        c.workers = Some(0);
+        assert!(c.validate().unwrap_err().to_string().contains("--workers"));
+        c.workers = None;
+        c.ambiguity_ratio = 0.0;
+        assert!(c.validate().unwrap_err().to_string().contains("--ambiguity-ratio"));
+    }
+}

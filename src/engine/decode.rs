@@ -1,0 +1,191 @@
+//! Image bytes -> 8-bit RGB, with limits checked before the full decode so
+//! a small file that claims huge dimensions costs nothing.
+
+use std::io::Cursor;
+
+use image::{DynamicImage, ImageFormat, ImageReader, RgbImage};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ImageLimits {
+    pub max_bytes: usize,
+    pub max_side: u32,
+    pub max_pixels: u64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    Png,
+    Jpeg,
+}
+
+impl Format {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Format::Png => "png",
+            Format::Jpeg => "jpeg",
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum DecodeError {
+    #[error("the image is empty")]
+    Empty,
+    #[error("the image is {got} bytes; the limit is {limit} bytes")]
+    TooManyBytes { got: usize, limit: usize },
+    #[error("the image is not PNG or JPEG (the only formats accepted)")]
+    UnsupportedFormat,
+    #[error("the image is {width}x{height} pixels; the limit is {max_side} pixels a side and {max_pixels} pixels in all")]
+    TooLarge { width: u32, height: u32, max_side: u32, max_pixels: u64 },
+    #[error("the {format} image cannot be decoded: {reason}")]
+    Corrupt { format: &'static str, reason: String },
+}
+
+pub struct Decoded {
+    pub rgb: RgbImage,
+    pub format: Format,
+}
+
+pub fn decode(bytes: &[u8], limits: &ImageLimits) -> Result<Decoded, DecodeError> {
+    if bytes.is_empty() {
+        return Err(DecodeError::Empty);
+    }
+    if bytes.len() > limits.max_bytes {
+        return Err(DecodeError::TooManyBytes { got: bytes.len(), limit: limits.max_bytes });
+    }
+    let (format, image_format) = match image::guess_format(bytes) {
+        Ok(ImageFormat::Png) => (Format::Png, ImageFormat::Png),
+        Ok(ImageFormat::Jpeg) => (Format::Jpeg, ImageFormat::Jpeg),
+        _ => return Err(DecodeError::UnsupportedFormat),
+    };
+    let corrupt = |e: image::ImageError| DecodeError::Corrupt {
+        format: format.as_str(),
+        reason: e.to_string(),
+    };
+    let reader = || ImageReader::with_format(Cursor::new(bytes), image_format);
+    let (width, height) = reader().into_dimensions().map_err(corrupt)?;
+    let pixels = u64::from(width) * u64::from(height);
+    if width == 0
+        || height == 0
+        || width > limits.max_side
+        || height > limits.max_side
+        || pixels > limits.max_pixels
+    {
+        return Err(DecodeError::TooLarge {
+            width,
+            height,
+            max_side: limits.max_side,
+            max_pixels: limits.max_pixels,
+        });
+    }
+    let mut reader = reader();
+    let mut decoder_limits = image::Limits::default();
+    decoder_limits.max_image_width = Some(limits.max_side);
+    decoder_limits.max_image_height = Some(limits.max_side);
+    // Room for a 16-bit RGBA decode plus the 8-bit copy.
+    decoder_limits.max_alloc = Some(pixels.saturating_mul(12).max(1 << 20));
+    reader.limits(decoder_limits);
+    let image = reader.decode().map_err(corrupt)?;
+    Ok(Decoded { rgb: to_rgb_over_white(image), format })
+}
+
+/// Grey is expanded; alpha is composited over white (the contract's rule).
+fn to_rgb_over_white(image: DynamicImage) -> RgbImage {
+    if !image.color().has_alpha() {
+        return image.into_rgb8();
+    }
+    let rgba = image.into_rgba8();
+    let (w, h) = rgba.dimensions();
+    let mut out = RgbImage::new(w, h);
+    for (dst, src) in out.pixels_mut().zip(rgba.pixels()) {
+        let a = u32::from(src[3]);
+        for c in 0..3 {
+            let v = u32::from(src[c]) * a + 255 * (255 - a);
+            dst[c] = ((v + 127) / 255) as u8;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::{Rgba, RgbaImage};
+
+    const LIMITS: ImageLimits = ImageLimits { max_bytes: 1 << 20, max_side: 64, max_pixels: 64 * 48 };
+
+    fn png(img: &DynamicImage) -> Vec<u8> {
+        let mut out = Vec::new();
+        img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png).unwrap();
+        out
+    }
+
+    #[test]
+    fn decodes_png_and_jpeg() {
+        let img = DynamicImage::ImageRgb8(RgbImage::from_pixel(10, 7, image::Rgb([10, 200, 30])));
+        let d = decode(&png(&img), &LIMITS).unwrap();
+        assert_eq!((d.rgb.dimensions(), d.format), ((10, 7), Format::Png));
+        let mut jpg = Vec::new();
+        img.write_to(&mut Cursor::new(&mut jpg), ImageFormat::Jpeg).unwrap();
+        let d = decode(&jpg, &LIMITS).unwrap();
+        assert_eq!((d.rgb.dimensions(), d.format), ((10, 7), Format::Jpeg));
+    }
+
+    #[test]
+    fn alpha_goes_over_white_and_grey_expands() {
+        let mut img = RgbaImage::from_pixel(2, 1, Rgba([0, 0, 0, 0]));
+        img.put_pixel(1, 0, Rgba([0, 0, 0, 255]));
+        let d = decode(&png(&DynamicImage::ImageRgba8(img)), &LIMITS).unwrap();
+        assert_eq!(d.rgb.get_pixel(0, 0).0, [255, 255, 255]);
+        assert_eq!(d.rgb.get_pixel(1, 0).0, [0, 0, 0]);
+        let grey = DynamicImage::ImageLuma8(image::GrayImage::from_pixel(1, 1, image::Luma([77])));
+        assert_eq!(decode(&png(&grey), &LIMITS).unwrap().rgb.get_pixel(0, 0).0, [77, 77, 77]);
+    }
+
+    #[test]
+    fn refuses_what_it_should() {
+        assert_eq!(decode(&[], &LIMITS).err(), Some(DecodeError::Empty));
+        assert_eq!(decode(b"GIF89a....", &LIMITS).err(), Some(DecodeError::UnsupportedFormat));
+        let big = DynamicImage::ImageRgb8(RgbImage::new(65, 2));
+        assert!(matches!(decode(&png(&big), &LIMITS), Err(DecodeError::TooLarge { width: 65, .. })));
+        let many = DynamicImage::ImageRgb8(RgbImage::new(64, 64));
+        assert!(matches!(decode(&png(&many), &LIMITS), Err(DecodeError::TooLarge { .. })));
+        let small = ImageLimits { max_bytes: 10, ..LIMITS };
+        let ok = png(&DynamicImage::ImageRgb8(RgbImage::new(4, 4)));
+        assert!(matches!(decode(&ok, &small), Err(DecodeError::TooManyBytes { limit: 10, .. })));
+        let mut truncated = ok.clone();
+        truncated.truncate(ok.len() / 2);
+        assert!(matches!(decode(&truncated, &LIMITS), Err(DecodeError::Corrupt { format: "png", .. })));
+    }
+
+    #[test]
+    fn header_with_huge_dimensions_is_refused_before_decoding() {
+        // A valid PNG signature and IHDR claiming 100000 x 100000, no data.
+        let mut bytes = vec![0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a];
+        let mut ihdr = b"IHDR".to_vec();
+        ihdr.extend(100_000u32.to_be_bytes());
+        ihdr.extend(100_000u32.to_be_bytes());
+        ihdr.extend([8, 2, 0, 0, 0]);
+        bytes.extend(13u32.to_be_bytes());
+        bytes.extend(&ihdr);
+        bytes.extend(crc32(&ihdr).to_be_bytes());
+    // An empty IDAT and IEND, so the header parses as a whole PNG's would.
+    for chunk in [&b"IDAT"[..], &b"IEND"[..]] {
+        bytes.extend(0u32.to_be_bytes());
+        bytes.extend(chunk);
+        bytes.extend(crc32(chunk).to_be_bytes());
+    }
+        assert!(matches!(decode(&bytes, &LIMITS), Err(DecodeError::TooLarge { width: 100_000, .. })));
+    }
+
+    fn crc32(data: &[u8]) -> u32 {
+        let mut crc = 0xffff_ffffu32;
+        for &b in data {
+            crc ^= u32::from(b);
+            for _ in 0..8 {
+                crc = if crc & 1 != 0 { (crc >> 1) ^ 0xedb8_8320 } else { crc >> 1 };
+            }
+        }
+        !crc
+    }
+}

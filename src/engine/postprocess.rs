@@ -1,0 +1,267 @@
+//! Heads -> pose and confidence: softmax over the heatmap cells that cover
+//! the floorplan (padding excluded), peak, 68 % radius, distinct peaks by
+//! greedy suppression (ambiguity and top-k), yaw and its spread, and an
+//! optional downsampled, quantized picture of the distribution.
+
+use super::preprocess::Geometry;
+use super::{vonmises, FusionOutput, ModelSpec};
+
+/// Tuning of the confidence numbers; see `Config` for the trade-offs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PostParams {
+    pub suppression_radius_m: f64,
+    pub ambiguity_ratio: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Options {
+    pub top_k: usize,
+    pub heatmap_size: usize,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Candidate {
+    pub x_px: f64,
+    pub y_px: f64,
+    pub mass: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeatmapImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+    pub scale: f64,
+    pub cell_width_px: f64,
+    pub cell_height_px: f64,
+}
+
+/// A pose in original floorplan pixels with its confidence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Estimate {
+    pub x_px: f64,
+    pub y_px: f64,
+    pub yaw_deg: f64,
+    pub kappa: f64,
+    pub yaw_std_deg: f64,
+    pub peak_probability: f64,
+    pub radius_68_m: f64,
+    pub ambiguous: bool,
+    pub second_peak_ratio: f64,
+    pub candidates: Vec<Candidate>,
+    pub heatmap: Option<HeatmapImage>,
+}
+
+/// The heatmap's cells, mapped to the original floorplan.
+struct Grid {
+    size: usize,
+    /// Preprocessed pixels per heatmap cell.
+    cell_px: f64,
+    cell_center: f64,
+    scale: f64,
+    valid_cols: usize,
+    valid_rows: usize,
+}
+
+impl Grid {
+    fn new(spec: &ModelSpec, plan: &Geometry, size: usize) -> Self {
+        let cell_px = spec.floorplan_size as f64 / size as f64;
+        // A cell is real floorplan when its centre lies inside the resized image.
+        let valid = |extent: u32| {
+            (0..size).take_while(|i| (*i as f64 + 0.5) * cell_px < f64::from(extent)).count().max(1)
+        };
+        Grid {
+            size,
+            cell_px,
+            cell_center: spec.cell_center,
+            scale: plan.scale,
+            valid_cols: valid(plan.resized_width),
+            valid_rows: valid(plan.resized_height),
+        }
+    }
+
+    fn to_px(&self, index: usize) -> (f64, f64) {
+        let (row, col) = (index / self.size, index % self.size);
+        let f = |i: usize| (i as f64 + self.cell_center) * self.cell_px / self.scale;
+        (f(col), f(row))
+    }
+}
+
+pub fn postprocess(
+    out: &FusionOutput,
+    spec: &ModelSpec,
+    plan: &Geometry,
+    pixels_per_meter: f64,
+    params: &PostParams,
+    options: &Options,
+) -> Estimate {
+    let grid = Grid::new(spec, plan, out.heatmap_size);
+    let probs = softmax_valid(&out.heatmap, &grid);
+    // Heatmap cells -> meters.
+    let cell_m = grid.cell_px / grid.scale / pixels_per_meter;
+    let suppression_cells = (params.suppression_radius_m / cell_m).max(2.0);
+    let peaks = distinct_peaks(&probs, &grid, suppression_cells, options.top_k.max(2));
+    let (peak, peak_mass) = peaks.first().copied().unwrap_or((0, 0.0));
+    let second_peak_ratio = match peaks.get(1) {
+        Some((_, m)) if peak_mass > 0.0 => (m / peak_mass).min(1.0),
+        _ => 0.0,
+    };
+    let (x_px, y_px) = grid.to_px(peak);
+    let [c, s] = out.orientation.map(f64::from);
+    let kappa = spec.concentration(f64::from(out.kappa_raw));
+    Estimate {
+        x_px,
+        y_px,
+        yaw_deg: yaw_degrees(c, s),
+        kappa,
+        yaw_std_deg: vonmises::yaw_std_deg(kappa),
+        peak_probability: f64::from(probs[peak]),
+        radius_68_m: radius_cells(&probs, &grid, peak, 0.68) * cell_m,
+        ambiguous: second_peak_ratio >= params.ambiguity_ratio,
+        second_peak_ratio,
+        candidates: peaks
+            .iter()
+            .take(options.top_k)
+            .map(|&(i, mass)| {
+                let (x_px, y_px) = grid.to_px(i);
+                Candidate { x_px, y_px, mass }
+            })
+            .collect(),
+        heatmap: (options.heatmap_size > 0).then(|| picture(&probs, &grid, options.heatmap_size)),
+    }
+}
+
+/// atan2 in degrees, in (-180, 180].
+pub fn yaw_degrees(cos: f64, sin: f64) -> f64 {
+    let d = sin.atan2(cos).to_degrees();
+    if d <= -180.0 {
+        d + 360.0
+    } else {
+        d
+    }
+}
+
+/// Probabilities over the full grid; padding cells get exactly 0.
+fn softmax_valid(logits: &[f32], grid: &Grid) -> Vec<f32> {
+    let mut probs = vec![0.0f32; logits.len()];
+    let rows = || (0..grid.valid_rows).map(|r| r * grid.size..r * grid.size + grid.valid_cols);
+    let max = rows()
+        .flat_map(|r| logits[r].iter().copied())
+        .filter(|v| !v.is_nan())
+        .fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0f64;
+    for r in rows() {
+        for (p, l) in probs[r.clone()].iter_mut().zip(&logits[r]) {
+            *p = if l.is_nan() { 0.0 } else { (l - max).exp() };
+            sum += f64::from(*p);
+        }
+    }
+    let inv = if sum > 0.0 && sum.is_finite() { (1.0 / sum) as f32 } else { 0.0 };
+    probs.iter_mut().for_each(|p| *p *= inv);
+    probs
+}
+
+/// Greedy suppression over local maxima: take the most likely unclaimed
+/// local maximum, claim every unclaimed cell within `radius` cells of it;
+/// its mass is what it claimed. Only local maxima compete, so the flank of
+/// one broad peak is never mistaken for a second one.
+fn distinct_peaks(probs: &[f32], grid: &Grid, radius: f64, count: usize) -> Vec<(usize, f64)> {
+    let (rows, cols, n) = (grid.valid_rows as isize, grid.valid_cols as isize, grid.size);
+    let mut claimed = vec![true; probs.len()];
+    let mut is_max = vec![false; probs.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            let i = r as usize * n + c as usize;
+            claimed[i] = false;
+            is_max[i] = (-1..=1).all(|dr| {
+                (-1..=1).all(|dc| {
+                    let (rr, cc) = (r + dr, c + dc);
+                    rr < 0 || cc < 0 || rr >= rows || cc >= cols || probs[rr as usize * n + cc as usize] <= probs[i]
+                })
+            });
+        }
+    }
+    let reach = radius.ceil() as isize;
+    let mut peaks = Vec::with_capacity(count);
+    while peaks.len() < count {
+        let best = probs
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| is_max[*i] && !claimed[*i])
+            .fold(None, |best: Option<(usize, f32)>, (i, &p)| match best {
+                Some((_, b)) if b >= p => best,
+                _ => Some((i, p)),
+            });
+        let Some((peak, _)) = best else { break };
+        let (pr, pc) = ((peak / n) as isize, (peak % n) as isize);
+        let mut mass = 0.0f64;
+        for r in (pr - reach).max(0)..=(pr + reach).min(rows - 1) {
+            for c in (pc - reach).max(0)..=(pc + reach).min(cols - 1) {
+                let d2 = ((r - pr).pow(2) + (c - pc).pow(2)) as f64;
+                let i = r as usize * n + c as usize;
+                if d2 <= radius * radius && !claimed[i] {
+                    claimed[i] = true;
+                    mass += f64::from(probs[i]);
+                }
+            }
+        }
+        peaks.push((peak, mass));
+    }
+    peaks
+}
+
+/// Smallest radius (in cells) around `peak` holding `fraction` of the mass,
+/// interpolated within quarter-cell distance bins; at least half a cell.
+fn radius_cells(probs: &[f32], grid: &Grid, peak: usize, fraction: f64) -> f64 {
+    const BINS_PER_CELL: f64 = 4.0;
+    let (pr, pc) = ((peak / grid.size) as f64, (peak % grid.size) as f64);
+    let max_d = ((grid.valid_rows.pow(2) + grid.valid_cols.pow(2)) as f64).sqrt();
+    let mut bins = vec![0.0f64; (max_d * BINS_PER_CELL) as usize + 2];
+    for r in 0..grid.valid_rows {
+        for c in 0..grid.valid_cols {
+            let d = ((r as f64 - pr).powi(2) + (c as f64 - pc).powi(2)).sqrt();
+            bins[(d * BINS_PER_CELL) as usize] += f64::from(probs[r * grid.size + c]);
+        }
+    }
+    let total: f64 = bins.iter().sum();
+    let target = fraction * total;
+    let mut acc = 0.0;
+    for (i, m) in bins.iter().enumerate() {
+        if acc + m >= target && *m > 0.0 {
+            let within = (target - acc) / m;
+            return ((i as f64 + within) / BINS_PER_CELL).max(0.5);
+        }
+        acc += m;
+    }
+    max_d
+}
+
+/// The valid part of the distribution summed into at most `max_side` cells
+/// on the longer side, quantized to bytes (mass = value * scale).
+fn picture(probs: &[f32], grid: &Grid, max_side: usize) -> HeatmapImage {
+    let (vw, vh) = (grid.valid_cols, grid.valid_rows);
+    let factor = (vw.max(vh) as f64 / max_side as f64).max(1.0);
+    let width = ((vw as f64 / factor).ceil() as usize).max(1);
+    let height = ((vh as f64 / factor).ceil() as usize).max(1);
+    let mut mass = vec![0.0f64; width * height];
+    for r in 0..vh {
+        let y = r * height / vh;
+        for c in 0..vw {
+            mass[y * width + c * width / vw] += f64::from(probs[r * grid.size + c]);
+        }
+    }
+    let max = mass.iter().copied().fold(0.0, f64::max);
+    let scale = if max > 0.0 { max / 255.0 } else { 1.0 };
+    let extent_px = |cells: usize| cells as f64 * grid.cell_px / grid.scale;
+    HeatmapImage {
+        width,
+        height,
+        data: mass.iter().map(|m| (m / scale).round().clamp(0.0, 255.0) as u8).collect(),
+        scale,
+        cell_width_px: extent_px(vw) / width as f64,
+        cell_height_px: extent_px(vh) / height as f64,
+    }
+}
+
+#[cfg(test)]
+mod tests;

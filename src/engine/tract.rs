@@ -1,0 +1,253 @@
+//! The bundle's stages in tract: each ONNX file is checked against its
+//! manifest hash, typed with the manifest's shapes, optimised and made
+//! runnable once at load. A `SimplePlan` runs through `&self`, so one plan
+//! serves every worker thread.
+
+use std::io::Read;
+use std::path::Path;
+use std::sync::Arc;
+
+use sha2::{Digest, Sha256};
+use tract_onnx::prelude::*;
+
+use super::manifest::Manifest;
+use super::{Engine, EngineError, FusionOutput, ModelSpec, Preprocessed, Tokens};
+
+type Plan = Arc<TypedRunnableModel>;
+
+/// A stage plan and where its named inputs and outputs sit.
+struct Stage {
+    name: &'static str,
+    plan: Plan,
+    outputs: Vec<usize>,
+}
+
+impl Stage {
+    fn run(&self, inputs: TVec<TValue>) -> Result<Vec<TValue>, EngineError> {
+        let out = self.plan.run(inputs).map_err(|e| EngineError::stage(self.name, e))?;
+        Ok(self.outputs.iter().map(|i| out[*i].clone()).collect())
+    }
+}
+
+pub struct TractEngine {
+    spec: ModelSpec,
+    floorplan: Stage,
+    image: Stage,
+    aggregator: Option<Stage>,
+    fusion: Stage,
+}
+
+impl TractEngine {
+    pub fn load(dir: &Path) -> Result<Self, EngineError> {
+        let manifest = Manifest::load(dir)?;
+        let spec = manifest.spec(dir)?;
+        for (_, path, sha) in manifest.stage_files(dir) {
+            verify_sha256(&path, &sha)?;
+        }
+        let file = |stage: &super::manifest::StageFile| dir.join(&stage.file);
+        let (c, sf, si) = (spec.dim, spec.floorplan_size, spec.image_size);
+        let (kf, ki) = (spec.floorplan_tokens, spec.image_tokens);
+        let stages = &manifest.stages;
+        let floorplan = load_stage(
+            "floorplan_encoder",
+            &file(&stages.floorplan_encoder),
+            &[("floorplan", vec![1, 3, sf, sf])],
+            &["floorplan_tokens"],
+        )?;
+        let image = load_stage(
+            "image_encoder",
+            &file(&stages.image_encoder),
+            &[("image", vec![1, 3, si, si])],
+            &["image_tokens"],
+        )?;
+        let fusion = load_stage(
+            "fusion",
+            &file(&stages.fusion),
+            &[("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, c])],
+            &["heatmap", "orientation", "kappa"],
+        )?;
+        let aggregator = match &stages.sequence_aggregator {
+            None => None,
+            Some(f) => Some(load_symbolic_aggregator(&file(f), ki, c)?),
+        };
+        Ok(TractEngine { spec, floorplan, image, aggregator, fusion })
+    }
+}
+
+fn verify_sha256(path: &Path, expected: &str) -> Result<(), EngineError> {
+    let bad = |reason: String| EngineError::Bundle { path: path.to_owned(), reason };
+    let mut file = std::fs::File::open(path).map_err(|e| bad(format!("cannot open: {e}")))?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut buf).map_err(|e| bad(format!("cannot read: {e}")))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    let got = hex::encode(hasher.finalize());
+    if got != expected {
+        return Err(bad(format!("sha256 is {got}, the manifest says {expected}")));
+    }
+    Ok(())
+}
+
+fn load_model(name: &'static str, path: &Path) -> Result<InferenceModel, EngineError> {
+    tract_onnx::onnx().model_for_path(path).map_err(|e| EngineError::stage(name, e))
+}
+
+/// Positions of the named model inputs (outputs), so a file whose
+/// inputs come in another order still works.
+fn positions(
+    name: &'static str,
+    model: &InferenceModel,
+    outlets: &[OutletId],
+    wanted: &[&str],
+) -> Result<Vec<usize>, EngineError> {
+    let labels: Vec<String> = outlets
+        .iter()
+        .map(|o| model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string())
+        .collect();
+    wanted
+        .iter()
+        .map(|w| {
+            labels.iter().position(|l| l == w).ok_or_else(|| EngineError::Stage {
+                stage: name,
+                reason: format!("has no tensor named {w:?} (it has {labels:?})"),
+            })
+        })
+        .collect()
+}
+
+fn load_stage(
+    name: &'static str,
+    path: &Path,
+    inputs: &[(&str, Vec<usize>)],
+    outputs: &[&str],
+) -> Result<Stage, EngineError> {
+    let mut model = load_model(name, path)?;
+    let err = |e| EngineError::stage(name, e);
+    let input_outlets = model.input_outlets().map_err(err)?.to_vec();
+    let names: Vec<&str> = inputs.iter().map(|(n, _)| *n).collect();
+    let at = positions(name, &model, &input_outlets, &names)?;
+    if input_outlets.len() != inputs.len() {
+        return Err(EngineError::Stage { stage: name, reason: format!("expects {} inputs", input_outlets.len()) });
+    }
+    // Reorder the model's inputs to the order this code feeds them.
+    let order: Vec<OutletId> = at.iter().map(|i| input_outlets[*i]).collect();
+    model.set_input_outlets(&order).map_err(err)?;
+    for (slot, (_, shape)) in inputs.iter().enumerate() {
+        model.set_input_fact(slot, f32::fact(shape).into()).map_err(err)?;
+    }
+    let output_outlets = model.output_outlets().map_err(err)?.to_vec();
+    let outputs = positions(name, &model, &output_outlets, outputs)?;
+    let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
+    Ok(Stage { name, plan, outputs })
+}
+
+/// The aggregator takes 1..max frames: one plan with a symbolic frame count.
+fn load_symbolic_aggregator(path: &Path, ki: usize, c: usize) -> Result<Stage, EngineError> {
+    let name = "sequence_aggregator";
+    let err = |e| EngineError::stage(name, e);
+    let mut model = load_model(name, path)?;
+    let frames = model.symbols.sym("M");
+    let shape: TVec<TDim> = tvec![1.to_dim(), frames.into(), ki.to_dim(), c.to_dim()];
+    model.set_input_fact(0, f32::fact(shape).into()).map_err(err)?;
+    let outlets = model.output_outlets().map_err(err)?.to_vec();
+    let outputs = positions(name, &model, &outlets, &["image_tokens"])?;
+    let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
+    Ok(Stage { name, plan, outputs })
+}
+
+fn tensor(name: &'static str, shape: &[usize], data: &[f32]) -> Result<TValue, EngineError> {
+    Ok(Tensor::from_shape(shape, data).map_err(|e| EngineError::stage(name, e))?.into())
+}
+
+fn floats(name: &'static str, value: &TValue) -> Result<Vec<f32>, EngineError> {
+    let view = value.try_as_plain_ram().map_err(|e| EngineError::stage(name, e))?;
+    Ok(view.as_slice::<f32>().map_err(|e| EngineError::stage(name, e))?.to_vec())
+}
+
+fn expect_len(name: &'static str, what: &str, got: usize, want: usize) -> Result<(), EngineError> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(EngineError::Stage { stage: name, reason: format!("{what} has {got} values, expected {want}") })
+    }
+}
+
+impl Engine for TractEngine {
+    fn spec(&self) -> &ModelSpec {
+        &self.spec
+    }
+
+    fn encode_floorplan(&self, plan: &Preprocessed) -> Result<Tokens, EngineError> {
+        let s = self.spec.floorplan_size;
+        let input = tensor(self.floorplan.name, &[1, 3, s, s], &plan.data)?;
+        let out = self.floorplan.run(tvec![input])?;
+        let data = floats(self.floorplan.name, &out[0])?;
+        let (k, c) = (self.spec.floorplan_tokens, self.spec.dim);
+        expect_len(self.floorplan.name, "floorplan_tokens", data.len(), k * c)?;
+        Ok(Tokens::new(k, c, data))
+    }
+
+    fn encode_images(&self, frames: &[&Preprocessed]) -> Result<Vec<Tokens>, EngineError> {
+        let s = self.spec.image_size;
+        let (k, c) = (self.spec.image_tokens, self.spec.dim);
+        frames
+            .iter()
+            .map(|frame| {
+                let input = tensor(self.image.name, &[1, 3, s, s], &frame.data)?;
+                let out = self.image.run(tvec![input])?;
+                let data = floats(self.image.name, &out[0])?;
+                expect_len(self.image.name, "image_tokens", data.len(), k * c)?;
+                Ok(Tokens::new(k, c, data))
+            })
+            .collect()
+    }
+
+    fn aggregate(&self, frames: &[&Tokens]) -> Result<Tokens, EngineError> {
+        let stage = self.aggregator.as_ref().ok_or(EngineError::Stage {
+            stage: "sequence_aggregator",
+            reason: "this bundle has no sequence aggregator".into(),
+        })?;
+        let (k, c) = (self.spec.image_tokens, self.spec.dim);
+        let mut data = Vec::with_capacity(frames.len() * k * c);
+        for f in frames {
+            data.extend_from_slice(&f.data);
+        }
+        let input = tensor(stage.name, &[1, frames.len(), k, c], &data)?;
+        let out = stage.run(tvec![input])?;
+        let data = floats(stage.name, &out[0])?;
+        expect_len(stage.name, "image_tokens", data.len(), k * c)?;
+        Ok(Tokens::new(k, c, data))
+    }
+
+    fn fuse(&self, pairs: &[(&Tokens, &Tokens)]) -> Result<Vec<FusionOutput>, EngineError> {
+        let name = self.fusion.name;
+        let (ki, kf, c) = (self.spec.image_tokens, self.spec.floorplan_tokens, self.spec.dim);
+        let h = self.spec.heatmap_size;
+        pairs
+            .iter()
+            .map(|(image, plan)| {
+                let out = self.fusion.run(tvec![
+                    tensor(name, &[1, ki, c], &image.data)?,
+                    tensor(name, &[1, kf, c], &plan.data)?
+                ])?;
+                let heatmap = floats(name, &out[0])?;
+                expect_len(name, "heatmap", heatmap.len(), h * h)?;
+                let orientation = floats(name, &out[1])?;
+                expect_len(name, "orientation", orientation.len(), 2)?;
+                let kappa = floats(name, &out[2])?;
+                expect_len(name, "kappa", kappa.len(), 1)?;
+                Ok(FusionOutput {
+                    heatmap,
+                    heatmap_size: h,
+                    orientation: [orientation[0], orientation[1]],
+                    kappa_raw: kappa[0],
+                })
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,203 @@
+//! Inference off the async runtime: admission control, a bounded queue and
+//! a fixed pool of worker threads sharing one engine.
+//!
+//! A request first takes a permit (`admit`); there are `workers +
+//! queue_capacity` of them, so a request that could only wait is refused at
+//! once (RESOURCE_EXHAUSTED) before any decoding is spent on it. With its
+//! permit it decodes, then sends a job; the reply comes back on a oneshot.
+//! Jobs whose caller went away (client cancel, deadline) are dropped before
+//! compute.
+
+mod worker;
+
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use tokio::sync::{oneshot, OwnedSemaphorePermit, Semaphore};
+
+use crate::engine::postprocess::{Estimate, Options, PostParams};
+use crate::engine::preprocess::Geometry;
+use crate::engine::{EngineError, Preprocessed, SharedEngine, Tokens};
+use crate::metrics::Metrics;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PoolConfig {
+    pub workers: usize,
+    pub queue_capacity: usize,
+    /// Most frames one worker runs through a stage together (1 = no batching).
+    pub max_batch: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum InferError {
+    #[error("the server is at capacity ({in_flight} frames in flight); retry with backoff")]
+    Overloaded { in_flight: usize },
+    #[error("the server is shutting down")]
+    ShuttingDown,
+    #[error(transparent)]
+    Engine(#[from] EngineError),
+    #[error("an inference worker failed: {0}")]
+    Worker(String),
+}
+
+/// Proof of admission; released when the request is answered or dropped.
+pub struct Permit {
+    _permit: OwnedSemaphorePermit,
+    metrics: Arc<Metrics>,
+}
+
+impl Drop for Permit {
+    fn drop(&mut self) {
+        self.metrics.in_flight.dec();
+    }
+}
+
+/// Wall-clock time of each stage of one job.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimes {
+    pub queue: Duration,
+    pub encode: Duration,
+    pub aggregate: Duration,
+    pub fuse: Duration,
+    pub postprocess: Duration,
+    pub floorplan_encode: Duration,
+}
+
+/// How to turn the heads into an answer.
+#[derive(Debug, Clone)]
+pub struct PostInput {
+    pub plan: Geometry,
+    pub pixels_per_meter: f64,
+    pub params: PostParams,
+    pub options: Options,
+}
+
+/// One frame to localize.
+pub struct FrameJob {
+    pub frame: Preprocessed,
+    /// Earlier frames' image tokens, oldest first (SEQUENCE mode).
+    pub history: Vec<Arc<Tokens>>,
+    /// Run the sequence aggregator over history + this frame.
+    pub aggregate: bool,
+    pub floorplan: Arc<Tokens>,
+    pub post: PostInput,
+}
+
+pub struct FrameOutput {
+    /// This frame's image tokens, for a session's ring.
+    pub tokens: Arc<Tokens>,
+    pub estimate: Estimate,
+    pub times: StageTimes,
+}
+
+enum Work {
+    Floorplan(Preprocessed, oneshot::Sender<Result<(Tokens, StageTimes), InferError>>),
+    Frame(Box<FrameJob>, oneshot::Sender<Result<FrameOutput, InferError>>),
+}
+
+struct Job {
+    work: Work,
+    enqueued: Instant,
+    span: tracing::Span,
+}
+
+pub struct Pool {
+    engine: SharedEngine,
+    tx: std::sync::Mutex<Option<crossbeam_channel::Sender<Job>>>,
+    permits: Arc<Semaphore>,
+    capacity: usize,
+    metrics: Arc<Metrics>,
+    workers: std::sync::Mutex<Vec<JoinHandle<()>>>,
+}
+
+impl Pool {
+    pub fn start(engine: SharedEngine, config: PoolConfig, metrics: Arc<Metrics>) -> Self {
+        let workers = config.workers.max(1);
+        let capacity = workers + config.queue_capacity;
+        let (tx, rx) = crossbeam_channel::bounded(capacity);
+        let handles = (0..workers)
+            .map(|i| {
+                let ctx = worker::Worker {
+                    engine: engine.clone(),
+                    rx: rx.clone(),
+                    metrics: metrics.clone(),
+                    max_batch: config.max_batch.max(1),
+                };
+                std::thread::Builder::new()
+                    .name(format!("floorloc-infer-{i}"))
+                    .spawn(move || ctx.run())
+                    .expect("spawning an inference thread at start-up")
+            })
+            .collect();
+        Pool {
+            engine,
+            tx: std::sync::Mutex::new(Some(tx)),
+            permits: Arc::new(Semaphore::new(capacity)),
+            capacity,
+            metrics,
+            workers: std::sync::Mutex::new(handles),
+        }
+    }
+
+    pub fn engine(&self) -> &SharedEngine {
+        &self.engine
+    }
+
+    /// Takes a place in the pipeline, or says at once that there is none.
+    pub fn admit(&self) -> Result<Permit, InferError> {
+        match self.permits.clone().try_acquire_owned() {
+            Ok(permit) => {
+                self.metrics.in_flight.inc();
+                Ok(Permit { _permit: permit, metrics: self.metrics.clone() })
+            }
+            Err(tokio::sync::TryAcquireError::Closed) => Err(InferError::ShuttingDown),
+            Err(tokio::sync::TryAcquireError::NoPermits) => {
+                self.metrics.rejected.with_label_values(&["overloaded"]).inc();
+                Err(InferError::Overloaded { in_flight: self.capacity })
+            }
+        }
+    }
+
+    fn send(&self, work: Work) -> Result<(), InferError> {
+        let tx = self.tx.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        let tx = tx.ok_or(InferError::ShuttingDown)?;
+        let job = Job { work, enqueued: Instant::now(), span: tracing::Span::current() };
+        // Permits bound the queue, so Full means a bug in the accounting;
+        // answer it as overload rather than block the runtime.
+        tx.try_send(job).map_err(|e| match e {
+            crossbeam_channel::TrySendError::Full(_) => InferError::Overloaded { in_flight: self.capacity },
+            crossbeam_channel::TrySendError::Disconnected(_) => InferError::ShuttingDown,
+        })?;
+        self.metrics.queue_depth.inc();
+        Ok(())
+    }
+
+    pub async fn encode_floorplan(&self, _permit: &Permit, plan: Preprocessed) -> Result<(Tokens, StageTimes), InferError> {
+        let (reply, rx) = oneshot::channel();
+        self.send(Work::Floorplan(plan, reply))?;
+        rx.await.map_err(|_| InferError::Worker("the worker dropped the job".into()))?
+    }
+
+    pub async fn localize(&self, _permit: &Permit, job: FrameJob) -> Result<FrameOutput, InferError> {
+        let (reply, rx) = oneshot::channel();
+        self.send(Work::Frame(Box::new(job), reply))?;
+        rx.await.map_err(|_| InferError::Worker("the worker dropped the job".into()))?
+    }
+
+    /// Refuses new work, lets the workers finish what is queued, joins them.
+    pub fn shutdown(&self) {
+        self.permits.close();
+        self.tx.lock().unwrap_or_else(|e| e.into_inner()).take();
+        let handles = std::mem::take(&mut *self.workers.lock().unwrap_or_else(|e| e.into_inner()));
+        for h in handles {
+            let _ = h.join();
+        }
+    }
+}
+
+impl Drop for Pool {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}

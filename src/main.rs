@@ -1,0 +1,51 @@
+//! The `floorloc` binary: parse the command line, start logging, hand over
+//! to the library.
+
+use clap::{Parser, Subcommand};
+
+use floorloc::cli::{ClientCommand, Connection};
+use floorloc::config::Config;
+
+#[derive(Parser)]
+#[command(name = "floorloc", version, about = "Where a camera stands on a floor plan (SLoFT), as a gRPC service")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+    #[command(flatten)]
+    connection: Connection,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the server.
+    Serve(Config),
+    #[command(flatten)]
+    Client(ClientCommand),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("floorloc: cannot start the async runtime: {e}");
+            return std::process::ExitCode::FAILURE;
+        }
+    };
+    let result = match cli.command {
+        Command::Serve(config) => {
+            floorloc::telemetry::init(config.log_format);
+            runtime.block_on(floorloc::run(config)).map_err(|e| e.to_string())
+        }
+        Command::Client(command) => {
+            runtime.block_on(floorloc::cli::run(&cli.connection, command)).map_err(|e| format!("{e:#}"))
+        }
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("floorloc: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
