@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
 cd trainer
 PY=../.venv/bin/python
-STEPS="${STEPS:-2400}"
+STEPS="${STEPS:-2200}"
 $PY -m floorloc_trainer.train --config tiny --out runs/tiny --steps "$STEPS" --seed 0
 $PY -m floorloc_trainer.evaluate --config tiny --checkpoint runs/tiny/last.pt --out runs/tiny/eval.json
 rm -rf ../models/sloft-tiny

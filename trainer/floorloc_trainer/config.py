@@ -46,6 +46,7 @@ class ModelConfig:
     aggregator_layers: int  # pairs of (spatial, temporal) self-attention layers
     aggregator_heads: int
     aggregator_mlp_ratio: float
+    yaw_bins: int = 12  # orientation hypotheses per floorplan cell
     dropout: float = 0.1
     max_frames: int = 7
     kappa_scale: float = 64.0

@@ -5,11 +5,11 @@ focal heatmap loss (alpha 0.25, gamma 2) on a Gaussian target
 + Laplacian smoothness on the heatmap (weight annealed to 0 over the first half)
 + (|d| - 1)^2 on the raw orientation vector.
 
-Two additions, both documented in the README: a softmax cross-entropy on the
-heatmap (the service reads the heatmap as a distribution, so its peak
-probability must be calibrated), and the von Mises term on the per-cell yaw
-at the ground-truth cell, which gives the orientation head a signal even
-while the position is still wrong.
+Additions, documented in the README: a softmax cross-entropy on the heatmap
+(the service reads the heatmap as a distribution, so its peak probability
+must be calibrated), and, at the ground-truth cell, the von Mises term on
+that cell's yaw and a cross-entropy on its yaw-bin distribution, which give
+the orientation head a signal even while the position is still wrong.
 """
 from __future__ import annotations
 
@@ -63,6 +63,15 @@ def von_mises_nll(d: torch.Tensor, kappa: torch.Tensor, yaw: torch.Tensor) -> to
     return (-kappa * cos + math.log(2 * math.pi) + log_i0(kappa)).mean()
 
 
+def yaw_bin_cross_entropy(logits: torch.Tensor, yaw: torch.Tensor, kappa: float = 8.0) -> torch.Tensor:
+    """logits [B,K] over K yaw bins at 2 pi k / K; target: a von Mises bump
+    (concentration kappa) around the true yaw, normalised over the bins."""
+    k = logits.shape[-1]
+    theta = torch.arange(k, dtype=logits.dtype, device=logits.device) * (2 * math.pi / k)
+    t = torch.softmax(kappa * torch.cos(theta[None, :] - yaw[:, None]), dim=1)
+    return -(t * F.log_softmax(logits, dim=1)).sum(1).mean()
+
+
 def laplacian_smoothness(logits: torch.Tensor) -> torch.Tensor:
     p = torch.sigmoid(logits)
     k = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]], device=logits.device)
@@ -77,7 +86,8 @@ def smooth_weight(step: int, total: int, w0: float) -> float:
 
 def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, step: int,
                total_steps: int, sigma: float, weights: dict | None = None) -> tuple[torch.Tensor, dict]:
-    w = {"focal": 1.0, "ce": 1.0, "vm": 0.5, "vm_cell": 0.5, "smooth": 1.0, "norm": 0.1} | (weights or {})
+    w = {"focal": 1.0, "ce": 1.0, "vm": 0.5, "vm_cell": 0.5, "yaw_bins": 1.0, "smooth": 1.0, "norm": 0.1} \
+        | (weights or {})
     heat, orient, kappa, extra = out["heatmap"], out["orientation"], out["kappa"], out["extra"]
     size = heat.shape[-1]
     target = gaussian_target(batch["xy"], size, sigma)
@@ -96,6 +106,7 @@ def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, 
         "ce": heatmap_cross_entropy(heat, target, valid),
         "vm": von_mises_nll(orient, k, yaw),
         "vm_cell": von_mises_nll(d_gt, k_gt, yaw),
+        "yaw_bins": yaw_bin_cross_entropy(extra["yaw_logits"][ar, idx], yaw),
         "smooth": laplacian_smoothness(heat),
         "norm": ((extra["d"].norm(dim=-1) - 1) ** 2).mean() + ((d_gt.norm(dim=-1) - 1) ** 2).mean(),
     }

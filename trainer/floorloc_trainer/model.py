@@ -198,16 +198,25 @@ class Fusion(nn.Module):
     """One learnable query fused with image and floorplan tokens, then the
     position and orientation heads.
 
-    Position head: the fused query modulates the floorplan tokens laid out on
-    their 2D grid (FiLM plus a query/token similarity channel); 3x3 conv + BN +
-    ReLU blocks run at token-grid resolution and a 1x1 conv predicts r*r
-    sub-cell logits per cell that a depth-to-space reshape lays out at full
-    floorplan resolution. This replaces bilinear upsampling, whose Resize op
-    dominated the per-frame cost in tract, with one matmul and a transpose.
+    Matching: the fused query is projected into one vector per orientation
+    hypothesis (`yaw_bins` directions in the floorplan frame), and each is
+    scored against every floorplan token: s[k, cell] = <W_k q, token(cell)>,
+    i.e. "does what the camera sees match what one would see from this cell
+    looking in direction k". The scores, their log-sum-exp over k, and the
+    floorplan tokens modulated by the query (FiLM) feed 3x3 conv + BN + ReLU
+    blocks at token-grid resolution.
 
-    Orientation head: yaw is predicted per grid cell (what the view implies
-    about heading depends on where the camera is) and read out weighted by the
-    position distribution over cells, so the answer is the yaw at the peak.
+    Position head: a 1x1 conv predicts r*r sub-cell logits per cell that a
+    depth-to-space reshape lays out at full floorplan resolution (this
+    replaces bilinear upsampling, whose Resize op dominated the per-frame
+    cost in tract, with one matmul and a transpose).
+
+    Orientation head, per cell: a distribution over the yaw bins (the match
+    scores refined by the conv blocks), its mean direction passed through
+    tanh with a learned correction, and a concentration logit. The outputs
+    are these per-cell values weighted by the position distribution over
+    cells (so the yaw is the yaw at the peak), the vector normalised and the
+    concentration through a sigmoid.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -215,28 +224,36 @@ class Fusion(nn.Module):
         c, ch = cfg.dim, cfg.head_channels
         self.grid = cfg.floorplan.grid
         self.r = cfg.floorplan.patch
+        self.bins = cfg.yaw_bins
         self.query = nn.Parameter(torch.randn(1, 1, c) * 0.02)
         self.layers = nn.ModuleList(
             DecoderLayer(c, cfg.fusion_heads, cfg.dropout) for _ in range(cfg.fusion_layers))
         self.ln_out = nn.LayerNorm(c)
         self.plan_in = nn.Conv2d(c, ch, 1)
         self.film = nn.Linear(c, 2 * ch)
-        self.sim_q = nn.Linear(c, c)
-        blocks = [conv_bn(ch + 1, ch)] + [conv_bn(ch, ch) for _ in range(cfg.head_blocks - 1)]
+        self.bin_q = nn.Linear(c, self.bins * c)
+        k = self.bins
+        blocks = [conv_bn(ch + k + 1, ch)] + [conv_bn(ch, ch) for _ in range(cfg.head_blocks - 1)]
         self.blocks = nn.Sequential(*blocks)
         self.heat = nn.Conv2d(ch, self.r * self.r, 1)
-        self.yaw = nn.Conv2d(ch, 3, 1)
+        self.yaw_refine = nn.Conv2d(ch, k, 1)
+        self.dir_refine = nn.Conv2d(ch, 2, 1)
+        self.kappa_head = nn.Conv2d(ch, 1, 1)
+        theta = torch.arange(k, dtype=torch.float32) * (2 * math.pi / k)
+        self.register_buffer("bin_dirs", torch.stack([torch.cos(theta), torch.sin(theta)], dim=1))  # [k, 2]
         # priors: a peak probability of ~1 % per cell before training (focal
-        # loss practice) and a vague yaw (kappa ~ 1)
+        # loss practice), a vague yaw (kappa ~ 1), refinements starting at zero
         nn.init.constant_(self.heat.bias, -4.6)
-        with torch.no_grad():
-            self.yaw.bias[2] = math.log(1.0 / (cfg.kappa_scale - 1.0))
+        for m in (self.yaw_refine, self.dir_refine):
+            nn.init.zeros_(m.weight)
+            nn.init.zeros_(m.bias)
+        nn.init.constant_(self.kappa_head.bias, math.log(1.0 / (cfg.kappa_scale - 1.0)))
 
     def forward(self, img: torch.Tensor, plan: torch.Tensor, per_cell: bool = False, repeat: int = 1):
         """repeat (training only): plan holds each distinct floorplan once and
         each is used by `repeat` consecutive rows of img."""
         n = img.shape[0]
-        g, r = self.grid, self.r
+        g, r, k = self.grid, self.r, self.bins
         p, _, c = plan.shape
         q = self.query.expand(n, -1, -1)
         for layer in self.layers:
@@ -246,21 +263,23 @@ class Fusion(nn.Module):
         gamma, beta = self.film(q).chunk(2, dim=1)
         x = x[:, None].expand(p, repeat, *x.shape[1:]).reshape(n, *x.shape[1:])
         x = x * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
-        sim = torch.matmul(self.sim_q(q).reshape(p, repeat, c), plan.transpose(1, 2)) * (1.0 / math.sqrt(c))
-        x = torch.cat([x, sim.reshape(n, 1, g, g)], dim=1)
+        v = self.bin_q(q).reshape(p, repeat * k, c)
+        scores = (torch.matmul(v, plan.transpose(1, 2)) * (1.0 / math.sqrt(c))).reshape(n, k, g, g)
+        x = torch.cat([x, scores, torch.logsumexp(scores, dim=1, keepdim=True)], dim=1)
         x = self.blocks(x)
         sub = self.heat(x)  # [n, r*r, g, g]
         heat = sub.reshape(n, r, r, g, g).permute(0, 3, 1, 4, 2).reshape(n, 1, g * r, g * r)
         # per-cell position weights = softmax over cells of the cell's total mass
-        cell_logit = torch.logsumexp(sub, dim=1).reshape(n, g * g)
-        w = torch.softmax(cell_logit, dim=1)[:, :, None]  # [n, g*g, 1]
-        y = self.yaw(x).reshape(n, 3, g * g).transpose(1, 2)  # [n, g*g, 3]
-        d_cell = torch.tanh(y[:, :, :2])
+        w = torch.softmax(torch.logsumexp(sub, dim=1).reshape(n, g * g), dim=1)[:, :, None]  # [n, g*g, 1]
+        yaw_logits = (scores + self.yaw_refine(x)).reshape(n, k, g * g).transpose(1, 2)  # [n, g*g, k]
+        mean_dir = torch.matmul(torch.softmax(yaw_logits, dim=2), self.bin_dirs)  # [n, g*g, 2]
+        d_cell = torch.tanh(mean_dir + self.dir_refine(x).reshape(n, 2, g * g).transpose(1, 2))
         d = (w * d_cell).sum(dim=1)  # [n, 2]
         orientation = d / torch.sqrt((d * d).sum(dim=1, keepdim=True) + 1e-8)
-        kappa = torch.sigmoid((w[:, :, 0] * y[:, :, 2]).sum(dim=1, keepdim=True))
+        k_cell = self.kappa_head(x).reshape(n, g * g)
+        kappa = torch.sigmoid((w[:, :, 0] * k_cell).sum(dim=1, keepdim=True))
         if per_cell:
-            return heat, orientation, kappa, {"d": d, "d_cell": d_cell, "k_cell": y[:, :, 2]}
+            return heat, orientation, kappa, {"d": d, "d_cell": d_cell, "k_cell": k_cell, "yaw_logits": yaw_logits}
         return heat, orientation, kappa
 
 
