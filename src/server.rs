@@ -66,6 +66,7 @@ pub async fn serve(
     }
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
     let floorplan_limit = app.limits.floorplan.max_bytes + ENVELOPE;
     let frame_limit = app.limits.frame.max_bytes + ENVELOPE;

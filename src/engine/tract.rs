@@ -94,7 +94,13 @@ fn verify_sha256(path: &Path, expected: &str) -> Result<(), EngineError> {
 }
 
 fn load_model(name: &'static str, path: &Path) -> Result<InferenceModel, EngineError> {
-    tract_onnx::onnx().model_for_path(path).map_err(|e| EngineError::stage(name, e))
+    // The exporter's shape hints name the batch symbolically; the shapes set
+    // here (concrete where the service knows them) are the ones that count.
+    tract_onnx::onnx()
+        .with_ignore_value_info(true)
+        .with_ignore_output_shapes(true)
+        .model_for_path(path)
+        .map_err(|e| EngineError::stage(name, e))
 }
 
 /// Positions of the named model inputs (outputs), so a file whose

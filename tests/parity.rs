@@ -1,0 +1,162 @@
+//! tract on the bundled fixtures computes what PyTorch computed: every
+//! stage from the stored input tensors within the fixture's tolerance, and
+//! the decoded pose of each fixture frame equal to the fixture's `expected`.
+//! Our own preprocessing of the fixture images is compared too.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+use floorloc::engine::decode::{decode, ImageLimits};
+use floorloc::engine::postprocess::{postprocess, Options, PostParams};
+use floorloc::engine::preprocess::{preprocess, Geometry};
+use floorloc::engine::tract::TractEngine;
+use floorloc::engine::{Engine, Preprocessed, Tokens};
+use serde_json::Value;
+
+fn bundle() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny")
+}
+
+fn engine() -> Arc<TractEngine> {
+    static ENGINE: OnceLock<Arc<TractEngine>> = OnceLock::new();
+    ENGINE.get_or_init(|| Arc::new(TractEngine::load(&bundle()).expect("the bundled model loads"))).clone()
+}
+
+struct Fixtures {
+    dir: PathBuf,
+    json: Value,
+}
+
+impl Fixtures {
+    fn load() -> Self {
+        let dir = bundle().join("fixtures");
+        let json = serde_json::from_slice(&std::fs::read(dir.join("fixtures.json")).unwrap()).unwrap();
+        Fixtures { dir, json }
+    }
+
+    fn tensor(&self, name: &str) -> (Vec<usize>, Vec<f32>) {
+        let t = &self.json["tensors"][name];
+        let shape: Vec<usize> = t["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+        let bytes = std::fs::read(self.dir.join(t["file"].as_str().unwrap())).unwrap();
+        let data: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        assert_eq!(data.len(), shape.iter().product::<usize>(), "{name}");
+        (shape, data)
+    }
+
+    fn tolerance(&self) -> f32 {
+        self.json["tolerance"]["abs"].as_f64().unwrap() as f32
+    }
+
+    fn plan(&self) -> (u32, u32, f64) {
+        let f = &self.json["floorplan"];
+        let (w, h) = (f["width"].as_u64().unwrap() as u32, f["height"].as_u64().unwrap() as u32);
+        (w, h, f["pixels_per_meter"].as_f64().unwrap())
+    }
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+fn chunk(data: &[f32], i: usize, n: usize) -> Vec<f32> {
+    let len = data.len() / n;
+    data[i * len..(i + 1) * len].to_vec()
+}
+
+const POST: PostParams = PostParams { suppression_radius_m: 2.0, ambiguity_ratio: 0.5 };
+
+fn close_pose(got: (f64, f64, f64), want: &Value, what: &str) {
+    let (x, y, yaw) = (want["x_px"].as_f64().unwrap(), want["y_px"].as_f64().unwrap(), want["yaw_deg"].as_f64().unwrap());
+    assert!((got.0 - x).abs() < 1e-6 && (got.1 - y).abs() < 1e-6, "{what}: position {got:?} vs ({x}, {y})");
+    let dyaw = ((got.2 - yaw + 540.0) % 360.0 - 180.0).abs();
+    assert!(dyaw < 0.05, "{what}: yaw {} vs {yaw}", got.2);
+}
+
+#[test]
+fn stages_match_pytorch_and_poses_decode_as_expected() {
+    let fx = Fixtures::load();
+    let engine = engine();
+    let spec = engine.spec().clone();
+    let tol = fx.tolerance();
+    let (w, h, ppm) = fx.plan();
+    let plan_geometry = Geometry::new(w, h, spec.floorplan_size);
+
+    let (_, plan_input) = fx.tensor("floorplan_input");
+    let plan = Preprocessed { size: spec.floorplan_size, data: plan_input, geometry: plan_geometry };
+    let plan_tokens = engine.encode_floorplan(&plan).unwrap();
+    let d = max_abs_diff(&plan_tokens.data, &fx.tensor("floorplan_tokens").1);
+    eprintln!("floorplan_tokens max abs diff {d:e}");
+    assert!(d <= tol, "floorplan_tokens differ by {d}");
+
+    let (shape, images) = fx.tensor("image_input");
+    let n = shape[0];
+    let (_, want_tokens) = fx.tensor("image_tokens");
+    let (_, want_heat) = fx.tensor("heatmap");
+    let (_, want_orient) = fx.tensor("orientation");
+    let (_, want_kappa) = fx.tensor("kappa");
+    let frames = fx.json["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), n);
+    let mut all_tokens: Vec<Tokens> = Vec::new();
+    let mut worst = [0f32; 4];
+    for i in 0..n {
+        let frame = Preprocessed { size: spec.image_size, data: chunk(&images, i, n), geometry: Geometry::new(320, 240, spec.image_size) };
+        let tokens = engine.encode_images(&[&frame]).unwrap().remove(0);
+        worst[0] = worst[0].max(max_abs_diff(&tokens.data, &chunk(&want_tokens, i, n)));
+        let out = engine.fuse(&[(&tokens, &plan_tokens)]).unwrap().remove(0);
+        worst[1] = worst[1].max(max_abs_diff(&out.heatmap, &chunk(&want_heat, i, n)));
+        worst[2] = worst[2].max(max_abs_diff(&out.orientation, &chunk(&want_orient, i, n)));
+        worst[3] = worst[3].max(max_abs_diff(&[out.kappa_raw], &chunk(&want_kappa, i, n)));
+        let e = postprocess(&out, &spec, &plan_geometry, ppm, &POST, &Options::default());
+        close_pose((e.x_px, e.y_px, e.yaw_deg), &frames[i]["expected"], &format!("frame {i}"));
+        all_tokens.push(tokens);
+    }
+    eprintln!("image_tokens / heatmap / orientation / kappa max abs diff {worst:?}");
+    assert!(worst.iter().all(|d| *d <= tol), "{worst:?} over {tol}");
+
+    let refs: Vec<&Tokens> = all_tokens.iter().collect();
+    let aggregated = engine.aggregate(&refs).unwrap();
+    let d = max_abs_diff(&aggregated.data, &fx.tensor("aggregated_tokens").1);
+    let out = engine.fuse(&[(&aggregated, &plan_tokens)]).unwrap().remove(0);
+    let ds = [
+        d,
+        max_abs_diff(&out.heatmap, &fx.tensor("seq_heatmap").1),
+        max_abs_diff(&out.orientation, &fx.tensor("seq_orientation").1),
+        max_abs_diff(&[out.kappa_raw], &fx.tensor("seq_kappa").1),
+    ];
+    eprintln!("aggregated_tokens / seq heatmap / orientation / kappa max abs diff {ds:?}");
+    assert!(ds.iter().all(|d| *d <= tol), "{ds:?} over {tol}");
+    let e = postprocess(&out, &spec, &plan_geometry, ppm, &POST, &Options::default());
+    close_pose((e.x_px, e.y_px, e.yaw_deg), &fx.json["sequence"]["expected"], "sequence");
+}
+
+#[test]
+fn our_preprocessing_of_the_fixture_files_is_close_to_pytorch() {
+    let fx = Fixtures::load();
+    let spec = engine().spec().clone();
+    let limits = ImageLimits { max_bytes: 1 << 26, max_side: 1 << 14, max_pixels: 1 << 28 };
+    let norm = &spec.normalize;
+
+    let png = std::fs::read(fx.dir.join(fx.json["floorplan"]["file"].as_str().unwrap())).unwrap();
+    let ours = preprocess(&decode(&png, &limits).unwrap().rgb, spec.floorplan_size, norm);
+    let (_, theirs) = fx.tensor("floorplan_input");
+    let d = max_abs_diff(&ours.data, &theirs);
+    let mean = ours.data.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).sum::<f32>() / theirs.len() as f32;
+    eprintln!("floorplan preprocessing: max abs diff {d:.4}, mean {mean:.5} (normalised units)");
+    // Same padding layout; resampling within one grey level (1/255/std).
+    assert!(d < 0.02 && mean < 0.001, "floorplan diff max {d} mean {mean}");
+
+    let (shape, images) = fx.tensor("image_input");
+    for (i, f) in fx.json["frames"].as_array().unwrap().iter().enumerate() {
+        let jpg = std::fs::read(fx.dir.join(f["file"].as_str().unwrap())).unwrap();
+        let ours = preprocess(&decode(&jpg, &limits).unwrap().rgb, spec.image_size, norm);
+        let theirs = chunk(&images, i, shape[0]);
+        let mean = ours.data.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).sum::<f32>() / theirs.len() as f32;
+        let d = max_abs_diff(&ours.data, &theirs);
+        eprintln!("frame {i} preprocessing: max abs diff {d:.4}, mean {mean:.5}");
+        // JPEG decoders may round differently: two grey levels at most.
+        assert!(d < 0.04 && mean < 0.005, "frame {i}: diff max {d} mean {mean}");
+    }
+}
