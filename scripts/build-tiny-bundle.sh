@@ -7,8 +7,8 @@ cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
 cd trainer
 PY=../.venv/bin/python
-STEPS="${STEPS:-2200}"
-$PY -m floorloc_trainer.train --config tiny --out runs/tiny --steps "$STEPS" --seed 0
+STEPS="${STEPS:-1300}"
+$PY -m floorloc_trainer.train --config tiny --out runs/tiny --steps "$STEPS" --warmup 100 --val-every 200 --ckpt-every 100 --seed 0
 $PY -m floorloc_trainer.evaluate --config tiny --checkpoint runs/tiny/last.pt --out runs/tiny/eval.json
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny --checkpoint runs/tiny/last.pt --evaluation runs/tiny/eval.json \
