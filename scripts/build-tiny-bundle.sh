@@ -13,3 +13,4 @@ $PY -m floorloc_trainer.evaluate --config tiny --checkpoint runs/tiny/last.pt --
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny --checkpoint runs/tiny/last.pt --evaluation runs/tiny/eval.json \
   --fixtures --out ../models/sloft-tiny
+$PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo

@@ -30,7 +30,9 @@ def write_fixtures(model: SLoFT, out: Path, seed: int = 0, floor_seed: int | Non
     fseed = floor_seed if floor_seed is not None else world.split_seeds("test", 1)[0]
     floor = world.make_floor(fseed)
     rng = np.random.default_rng([fseed, seed, 99])
-    plan = world.render_plan(floor, rng, rotation_deg=0.0)
+    # a plan the size a client would upload (long side ~480 px), not the model's input size
+    plan = world.render_plan(floor, rng, ppm=480.0 / max(floor.width, floor.height), style="filled",
+                             rotation_deg=0.0)
     Image.fromarray(plan.image).save(out / "floorplan.png", optimize=True)
     poses = world.sample_walk(floor, rng, FIXTURE_FRAMES)
     frames_meta = []
