@@ -78,7 +78,7 @@ pub struct Args {
     pub warmup: u64,
 
     /// Folder of frames (.jpg, .jpeg, .png, used in name order). Default:
-    /// models/sloft-tiny/fixtures/*.jpg, else examples/demo.
+    /// models/sloft-tiny/fixtures/*.jpg, else examples/demo/frames.
     #[arg(long)]
     pub frames: Option<PathBuf>,
 

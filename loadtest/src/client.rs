@@ -89,7 +89,7 @@ pub fn client_timeout(since: Instant) -> Outcome {
 pub fn load_frames(dir: Option<&Path>) -> anyhow::Result<(PathBuf, Vec<Vec<u8>>)> {
     let dirs: Vec<PathBuf> = match dir {
         Some(d) => vec![d.to_path_buf()],
-        None => vec!["models/sloft-tiny/fixtures".into(), "examples/demo".into()],
+        None => vec!["models/sloft-tiny/fixtures".into(), "examples/demo/frames".into()],
     };
     for d in &dirs {
         let Ok(entries) = std::fs::read_dir(d) else { continue };
