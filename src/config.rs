@@ -63,6 +63,12 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_PRELOAD_TOKENS", default_value_t = true, action = clap::ArgAction::Set)]
     pub preload_tokens: bool,
 
+    /// Re-read the floorplan index from the data directory this often, in
+    /// seconds (0 = never). Set it when several replicas share one data
+    /// directory, so each sees the others' new and replaced floorplans.
+    #[arg(long, env = "FLOORLOC_INDEX_REFRESH_SECS", default_value_t = 0)]
+    pub index_refresh_secs: u64,
+
     /// Largest floorplan upload, in MiB.
     #[arg(long, env = "FLOORLOC_MAX_FLOORPLAN_MIB", default_value_t = 32)]
     pub max_floorplan_mib: usize,

@@ -91,6 +91,7 @@ pub async fn serve(
         });
     let mut grpc = tokio::spawn(grpc);
 
+    tokio::spawn(app.clone().refresh_index_forever());
     let metrics_task = listeners.metrics.map(|l| tokio::spawn(serve_metrics(l, app.clone())));
 
     let ready = {

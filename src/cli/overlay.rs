@@ -10,15 +10,20 @@ use image::{Rgb, RgbImage};
 use crate::proto as pb;
 
 pub fn draw(plan: &[u8], pixels_per_meter: f64, answers: &[&pb::LocalizeResponse], out: &Path) -> Result<()> {
-    let mut img = image::ImageReader::new(Cursor::new(plan))
+    let plan = image::ImageReader::new(Cursor::new(plan))
         .with_guessed_format()?
         .decode()
         .context("decoding the floorplan image")?
         .into_rgb8();
-    let scale = f64::from(img.width().max(img.height()));
+    // Small plans are drawn larger so that arrows and circles stay legible;
+    // every coordinate below is in original plan pixels times `zoom`.
+    let zoom = (MIN_SIDE / f64::from(plan.width().max(plan.height()))).max(1.0);
+    let (w, h) = ((f64::from(plan.width()) * zoom) as u32, (f64::from(plan.height()) * zoom) as u32);
+    let mut img = image::imageops::resize(&plan, w, h, image::imageops::FilterType::Nearest);
+    let scale = f64::from(w.max(h));
     if let Some(last) = answers.last() {
         if let Some(h) = &last.heatmap {
-            heatmap(&mut img, h);
+            heatmap(&mut img, h, zoom);
         }
     }
     let arrow_len = (scale * 0.04).max(12.0);
@@ -29,10 +34,10 @@ pub fn draw(plan: &[u8], pixels_per_meter: f64, answers: &[&pb::LocalizeResponse
         let (colour, t) = if last { (Rgb([220, 20, 20]), thickness * 1.5) } else { (Rgb([30, 80, 220]), thickness) };
         if last {
             if let Some(c) = &a.confidence {
-                ring(&mut img, p.x_px, p.y_px, c.radius_68_m * pixels_per_meter, t, Rgb([255, 140, 0]));
+                ring(&mut img, p.x_px * zoom, p.y_px * zoom, c.radius_68_m * pixels_per_meter * zoom, t, Rgb([255, 140, 0]));
             }
         }
-        arrow(&mut img, p.x_px, p.y_px, p.yaw_deg.to_radians(), arrow_len, t, colour);
+        arrow(&mut img, p.x_px * zoom, p.y_px * zoom, p.yaw_deg.to_radians(), arrow_len, t, colour);
     }
     img.save(out).with_context(|| format!("writing {}", out.display()))
 }
@@ -47,17 +52,21 @@ fn blend(img: &mut RgbImage, x: i64, y: i64, colour: Rgb<u8>, alpha: f64) {
     }
 }
 
-fn heatmap(img: &mut RgbImage, h: &pb::Heatmap) {
+const MIN_SIDE: f64 = 640.0;
+
+fn heatmap(img: &mut RgbImage, h: &pb::Heatmap, zoom: f64) {
     for row in 0..h.height {
         for col in 0..h.width {
             let v = h.data.get((row * h.width + col) as usize).copied().unwrap_or(0);
-            if v == 0 {
+            // Opacity grows with the cell's mass relative to the peak's.
+            let alpha = 0.65 * (f64::from(v) / 255.0).powi(2);
+            if alpha < 0.01 {
                 continue;
             }
-            let alpha = 0.15 + 0.6 * f64::from(v) / 255.0;
-            let (x0, y0) = (f64::from(col) * h.cell_width_px, f64::from(row) * h.cell_height_px);
-            for y in y0 as i64..(y0 + h.cell_height_px).ceil() as i64 {
-                for x in x0 as i64..(x0 + h.cell_width_px).ceil() as i64 {
+            let (cw, ch) = (h.cell_width_px * zoom, h.cell_height_px * zoom);
+            let (x0, y0) = (f64::from(col) * cw, f64::from(row) * ch);
+            for y in y0 as i64..(y0 + ch).ceil() as i64 {
+                for x in x0 as i64..(x0 + cw).ceil() as i64 {
                     blend(img, x, y, Rgb([255, 0, 0]), alpha);
                 }
             }

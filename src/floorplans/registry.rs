@@ -52,19 +52,19 @@ fn tokens_key(key: &FloorplanKey, etag: &str, model: &str) -> String {
 impl Registry {
     /// Loads the index from the store.
     pub fn open(store: Arc<dyn BlobStore>) -> Result<Self, StoreError> {
-        let mut index = BTreeMap::new();
-        for blob in store.list("floorplans/").map_err(io_err("listing floorplans"))? {
-            let parts: Vec<&str> = blob.split('/').collect();
-            let [_, tenant, building, floor, "meta.json"] = parts[..] else { continue };
-            let Ok(key) = FloorplanKey::new(tenant, building, floor) else { continue };
-            let Some(bytes) = store.get(&blob).map_err(io_err(format!("reading {blob}")))? else {
-                continue;
-            };
-            let record: Record = serde_json::from_slice(&bytes)
-                .map_err(|e| StoreError::Corrupt { key: blob.clone(), reason: e.to_string() })?;
-            index.insert(key, record);
-        }
+        let index = load_index(&*store)?;
         Ok(Registry { store, index: RwLock::new(index), writes: Mutex::new(()) })
+    }
+
+    /// Re-reads the index from the store, to see what other replicas
+    /// sharing it have written. Returns the number of floorplans.
+    pub fn refresh(&self) -> Result<usize, StoreError> {
+        // Our own writes wait, so none is lost between the read and the swap.
+        let _serial = self.writes.lock().unwrap_or_else(|e| e.into_inner());
+        let index = load_index(&*self.store)?;
+        let n = index.len();
+        *self.index.write().unwrap_or_else(|e| e.into_inner()) = index;
+        Ok(n)
     }
 
     pub fn len(&self) -> usize {
@@ -172,6 +172,21 @@ impl Registry {
         let tkey = tokens_key(key, etag, model);
         self.store.put(&tkey, &encode_tokens(tokens)).map_err(io_err(format!("writing {tkey}")))
     }
+}
+
+fn load_index(store: &dyn BlobStore) -> Result<BTreeMap<FloorplanKey, Record>, StoreError> {
+    let mut index = BTreeMap::new();
+    for blob in store.list("floorplans/").map_err(io_err("listing floorplans"))? {
+        let parts: Vec<&str> = blob.split('/').collect();
+        let [_, tenant, building, floor, "meta.json"] = parts[..] else { continue };
+        let Ok(key) = FloorplanKey::new(tenant, building, floor) else { continue };
+        // Gone between the listing and the read: deleted meanwhile.
+        let Some(bytes) = store.get(&blob).map_err(io_err(format!("reading {blob}")))? else { continue };
+        let record: Record = serde_json::from_slice(&bytes)
+            .map_err(|e| StoreError::Corrupt { key: blob.clone(), reason: e.to_string() })?;
+        index.insert(key, record);
+    }
+    Ok(index)
 }
 
 fn encode_tokens(tokens: &Tokens) -> Vec<u8> {

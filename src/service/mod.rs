@@ -95,6 +95,7 @@ pub struct App {
     sessions: AtomicUsize,
     shutdown: Shutdown,
     pub shutdown_grace: Duration,
+    pub index_refresh: Option<Duration>,
 }
 
 impl App {
@@ -131,6 +132,7 @@ impl App {
             sessions: AtomicUsize::new(0),
             shutdown,
             shutdown_grace: config.shutdown_grace(),
+            index_refresh: (config.index_refresh_secs > 0).then(|| Duration::from_secs(config.index_refresh_secs)),
         }))
     }
 
@@ -180,6 +182,27 @@ impl App {
         };
         self.pool.localize(&permit, job).await?;
         Ok(())
+    }
+
+    /// Re-reads the floorplan index every `index_refresh`, until shutdown.
+    pub async fn refresh_index_forever(self: Arc<Self>) {
+        let Some(every) = self.index_refresh else { return };
+        let mut shutdown = self.shutdown_signal();
+        let mut tick = tokio::time::interval(every);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        tick.tick().await;
+        loop {
+            tokio::select! {
+                () = shutdown.wait() => return,
+                _ = tick.tick() => {}
+            }
+            let app = self.clone();
+            match blocking(move || app.registry.refresh()).await {
+                Ok(Ok(n)) => self.metrics.floorplans.set(n as i64),
+                Ok(Err(e)) => tracing::warn!(error = %e, "floorplan index refresh failed"),
+                Err(e) => tracing::warn!(error = %e, "floorplan index refresh failed"),
+            }
+        }
     }
 
     fn refresh_cache_gauges(&self) {

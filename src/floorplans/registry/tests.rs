@@ -80,3 +80,14 @@ fn corrupt_token_files_are_reported() {
     bytes.pop();
     assert!(decode_tokens(&bytes).unwrap_err().contains("need"));
 }
+
+#[test]
+fn refresh_sees_what_another_process_wrote() {
+    let dir = tempfile::tempdir().unwrap();
+    let ours = open(dir.path());
+    let theirs = open(dir.path());
+    theirs.put(&key("b", "9"), record("b", "9", "e"), b"x").unwrap();
+    assert!(ours.get(&key("b", "9")).is_none());
+    assert_eq!(ours.refresh().unwrap(), 1);
+    assert_eq!(ours.get(&key("b", "9")).unwrap().etag, "e");
+}
