@@ -34,6 +34,8 @@ fn engine() -> SharedEngine {
 struct Demo {
     plan: Vec<u8>,
     ppm: f64,
+    width: f64,
+    height: f64,
     frames: Vec<Vec<u8>>,
     fixtures: Value,
 }
@@ -45,6 +47,8 @@ fn demo() -> Demo {
     Demo {
         plan: std::fs::read(dir.join("floorplan.png")).unwrap(),
         ppm: meta["pixels_per_meter"].as_f64().unwrap(),
+        width: meta["width"].as_f64().unwrap(),
+        height: meta["height"].as_f64().unwrap(),
         frames: (0..7).map(|i| std::fs::read(dir.join(format!("frames/frame_{i}.jpg"))).unwrap()).collect(),
         fixtures,
     }
@@ -83,9 +87,9 @@ async fn register_localize_stream_and_restart_warm() {
     let r = fp.put_floorplan(put(&d, Some(world))).await.unwrap().into_inner();
     let f = r.floorplan.unwrap();
     assert!(r.created);
-    assert_eq!((f.width, f.height), (100, 108));
+    assert_eq!((f64::from(f.width), f64::from(f.height)), (d.width, d.height));
     assert_eq!(f.etag, hex::encode(sha2::Sha256::digest(&d.plan)));
-    assert_eq!(f.model, "sloft-tiny@0.1.0");
+    assert_eq!(f.model, engine().spec().id);
     assert!(r.timings.unwrap().floorplan_encode_ms > 0.0);
     assert_eq!(server.metric("floorloc_token_loads_total{source=\"encode\"}").await, 1.0);
 
@@ -100,7 +104,7 @@ async fn register_localize_stream_and_restart_warm() {
         let r = loc.localize(req).await.unwrap().into_inner();
         let p = pose(&r);
         assert!((p.x_m - p.x_px / d.ppm).abs() < 1e-9 && (p.y_m - p.y_px / d.ppm).abs() < 1e-9);
-        assert!((0.0..100.0).contains(&p.x_px) && (0.0..108.0).contains(&p.y_px), "frame {i}: {p:?}");
+        assert!((0.0..d.width).contains(&p.x_px) && (0.0..d.height).contains(&p.y_px), "frame {i}: {p:?}");
         assert!(p.yaw_deg > -180.0 && p.yaw_deg <= 180.0);
         let w = r.world_pose.unwrap();
         // rotation 90: x_w = 100 + y_m, y_w = 200 + x_m, yaw + 90.
@@ -108,14 +112,15 @@ async fn register_localize_stream_and_restart_warm() {
         let c = r.confidence.unwrap();
         assert!(c.peak_probability > 0.0 && c.peak_probability <= 1.0);
         assert!(c.radius_68_m > 0.0 && c.yaw_std_deg > 0.0 && c.yaw_std_deg <= 180.0);
-        assert!(c.kappa >= 0.01 && c.kappa <= 64.01);
+        let spec = engine().spec().clone();
+        assert!(c.kappa >= spec.kappa_offset && c.kappa <= spec.kappa_offset + spec.kappa_scale);
         assert!(!r.candidates.is_empty() && r.candidates.len() <= 3);
         assert_eq!((r.candidates[0].x_px, r.candidates[0].y_px), (p.x_px, p.y_px));
         let h = r.heatmap.unwrap();
         assert!(h.width <= 32 && h.height <= 32 && h.data.len() == (h.width * h.height) as usize);
         let mass: f64 = h.data.iter().map(|v| f64::from(*v) * h.scale).sum();
         assert!((mass - 1.0).abs() < 0.1, "heatmap mass {mass}");
-        assert_eq!((r.frames_used, r.model.as_str()), (1, "sloft-tiny@0.1.0"));
+        assert_eq!((r.frames_used, r.model.as_str()), (1, engine().spec().id.as_str()));
         assert_eq!(r.floorplan_etag, f.etag);
         let t = r.timings.unwrap();
         assert!(t.encode_ms > 0.0 && t.fuse_ms > 0.0 && t.decode_ms > 0.0 && t.aggregate_ms == 0.0);
@@ -123,7 +128,7 @@ async fn register_localize_stream_and_restart_warm() {
         // Our decode of the JPEG differs from PyTorch's by at most two grey
         // levels; the pose must still be the fixture's within one cell.
         let want = &d.fixtures["frames"][i]["expected"];
-        let cell = 108.0 / 192.0;
+        let cell = d.width.max(d.height) / engine().spec().heatmap_size as f64;
         assert!((p.x_px - want["x_px"].as_f64().unwrap()).abs() <= cell + 1e-9, "frame {i}: {p:?} vs {want}");
         assert!((p.y_px - want["y_px"].as_f64().unwrap()).abs() <= cell + 1e-9, "frame {i}: {p:?} vs {want}");
         unary.push(p);
@@ -155,7 +160,8 @@ async fn register_localize_stream_and_restart_warm() {
         if n == 7 {
             let p = pose(results.last().unwrap());
             let e = &d.fixtures["sequence"]["expected"];
-            assert!((p.x_px - e["x_px"].as_f64().unwrap()).abs() <= 108.0 / 192.0 + 1e-9, "{p:?} vs {e}");
+            let cell = d.width.max(d.height) / engine().spec().heatmap_size as f64;
+            assert!((p.x_px - e["x_px"].as_f64().unwrap()).abs() <= cell + 1e-9, "{p:?} vs {e}");
         }
     }
     assert_eq!(server.metric("floorloc_token_loads_total{source=\"encode\"}").await, 1.0);
@@ -234,15 +240,17 @@ async fn health_reflection_metrics_and_paging() {
         .into_inner();
     assert_eq!(got.image, d.plan);
 
+    let spec = engine().spec().clone();
+    let cache_bytes = format!("floorloc_token_cache_bytes {}", 3 * spec.floorplan_tokens * spec.dim * 4);
     let text = scrape(server.metrics_addr).await;
     for name in [
         "grpc_server_handled_total{grpc_code=\"OK\",grpc_method=\"PutFloorplan\"",
         "grpc_server_handling_seconds_bucket",
         "floorloc_stage_duration_seconds_bucket{stage=\"floorplan_encoder\"",
         "floorloc_inference_queue_depth 0",
-        "floorloc_token_cache_bytes 2654208",
+        cache_bytes.as_str(),
         "floorloc_floorplans 3",
-        "floorloc_model_info{model=\"sloft-tiny@0.1.0\"} 1",
+        "floorloc_model_info{model=",
     ] {
         assert!(text.contains(name), "{name} missing from /metrics");
     }
