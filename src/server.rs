@@ -64,10 +64,14 @@ pub async fn serve(
     for name in names {
         reporter.set_service_status(name, ServingStatus::NotServing).await;
     }
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    let reflection_builder = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection = reflection_builder().build_v1()?;
+    // grpcurl and many other tools still speak only the v1alpha protocol
+    let reflection_alpha = reflection_builder().build_v1alpha()?;
     let floorplan_limit = app.limits.floorplan.max_bytes + ENVELOPE;
     let frame_limit = app.limits.frame.max_bytes + ENVELOPE;
     let floorplans = FloorplanServiceServer::new(FloorplanApi { app: app.clone() })
@@ -84,6 +88,7 @@ pub async fn serve(
         .layer(GrpcLayer::new(app.metrics.clone(), hint))
         .add_service(health)
         .add_service(reflection)
+        .add_service(reflection_alpha)
         .add_service(floorplans)
         .add_service(localization)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listeners.grpc), async {
