@@ -1,0 +1,116 @@
+//! Times the stages of a model bundle through floorloc's own engine (the
+//! `TractEngine` the server runs, built the same way), one command per line
+//! on stdin, so that `scripts/bench_engine.py` can alternate its rounds with
+//! onnxruntime's on the same ONNX files. Inputs are pseudo-random tensors of
+//! the manifest's shapes; the bundle is loaded (and its plans optimised)
+//! once, before the first command.
+//!
+//! Protocol: it prints one JSON line `{"ready": ...}`, then answers each
+//! `run STAGE REPS` with `{"stage": STAGE, "ms": [...]}`; `quit` or end of
+//! input stops it. STAGE is floorplan_encoder, image_encoder,
+//! sequence_aggregator (max_frames frames) or fusion.
+//!
+//!     cargo run --release --example engine_bench -- models/sloft-tiny
+
+use std::io::{BufRead, Write};
+use std::path::PathBuf;
+use std::time::Instant;
+
+use floorloc::engine::preprocess::Geometry;
+use floorloc::engine::tract::TractEngine;
+use floorloc::engine::{Engine, ModelSpec, Preprocessed, Tokens};
+
+/// Uniform values in [-1, 1) from a fixed xorshift, so every run times the
+/// same numbers.
+fn noise(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        })
+        .collect()
+}
+
+struct Inputs {
+    plan: Preprocessed,
+    frame: Preprocessed,
+    plan_tokens: Tokens,
+    frame_tokens: Vec<Tokens>,
+}
+
+impl Inputs {
+    fn new(spec: &ModelSpec) -> Self {
+        let image = |size: usize, seed| Preprocessed {
+            size,
+            data: noise(3 * size * size, seed),
+            geometry: Geometry::new(size as u32, size as u32, size),
+        };
+        let frames = spec.max_frames.max(1);
+        Inputs {
+            plan: image(spec.floorplan_size, 1),
+            frame: image(spec.image_size, 2),
+            plan_tokens: Tokens::new(spec.floorplan_tokens, spec.dim, noise(spec.floorplan_tokens * spec.dim, 3)),
+            frame_tokens: (0..frames)
+                .map(|i| Tokens::new(spec.image_tokens, spec.dim, noise(spec.image_tokens * spec.dim, 4 + i as u64)))
+                .collect(),
+        }
+    }
+}
+
+fn run_stage(engine: &TractEngine, inputs: &Inputs, stage: &str) -> Result<(), String> {
+    let r = match stage {
+        "floorplan_encoder" => engine.encode_floorplan(&inputs.plan).map(drop),
+        "image_encoder" => engine.encode_images(&[&inputs.frame]).map(drop),
+        "sequence_aggregator" => engine.aggregate(&inputs.frame_tokens.iter().collect::<Vec<_>>()).map(drop),
+        "fusion" => engine.fuse(&[(&inputs.frame_tokens[0], &inputs.plan_tokens)]).map(drop),
+        other => return Err(format!("unknown stage {other:?}")),
+    };
+    r.map_err(|e| e.to_string())
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let bundle = PathBuf::from(std::env::args().nth(1).unwrap_or_else(|| "models/sloft-tiny".into()));
+    let t0 = Instant::now();
+    let engine = TractEngine::load(&bundle)?;
+    let load_s = t0.elapsed().as_secs_f64();
+    let spec = engine.spec().clone();
+    let inputs = Inputs::new(&spec);
+    let mut out = std::io::stdout().lock();
+    let ready = serde_json::json!({
+        "ready": true,
+        "bundle": bundle.display().to_string(),
+        "model": spec.id,
+        "load_s": load_s,
+        "max_frames": spec.max_frames,
+    });
+    writeln!(out, "{ready}")?;
+    out.flush()?;
+    for line in std::io::stdin().lock().lines() {
+        let line = line?;
+        let words: Vec<&str> = line.split_whitespace().collect();
+        let reply = match words.as_slice() {
+            ["quit"] | [] => break,
+            ["run", stage, reps] => {
+                let reps: usize = reps.parse()?;
+                let mut ms = Vec::with_capacity(reps);
+                let mut error = None;
+                for _ in 0..reps {
+                    let t = Instant::now();
+                    if let Err(e) = run_stage(&engine, &inputs, stage) {
+                        error = Some(e);
+                        break;
+                    }
+                    ms.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                serde_json::json!({"stage": stage, "ms": ms, "error": error})
+            }
+            _ => serde_json::json!({"error": format!("unknown command {line:?}")}),
+        };
+        writeln!(out, "{reply}")?;
+        out.flush()?;
+    }
+    Ok(())
+}
