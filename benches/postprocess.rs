@@ -1,7 +1,7 @@
 //! Heatmap -> pose and confidence: softmax over the valid cells, peak, 68 %
 //! radius, distinct peaks (ambiguity, top-k) and the optional picture, on a
 //! heatmap of the bundle's size with two competing bumps (the ambiguous
-//! case, the one that makes the suppression loop work).
+//! case) and on a diffuse one (a weak model's answer).
 
 use std::path::Path;
 
@@ -27,24 +27,27 @@ fn two_bumps(size: usize) -> Vec<f32> {
 fn bench(c: &mut Criterion) {
     let dir = Path::new(BUNDLE);
     let spec = Manifest::load(dir).and_then(|m| m.spec(dir)).expect("bundle manifest");
-    let out = FusionOutput {
-        heatmap: two_bumps(spec.heatmap_size),
-        heatmap_size: spec.heatmap_size,
-        orientation: [0.6, 0.8],
-        kappa_raw: 0.5,
-    };
-    // A 1600x1200 plan at 20 px/m: padding on the short side is excluded.
-    let geometry = Geometry::new(1600, 1200, spec.floorplan_size);
+    let head = |heatmap| FusionOutput { heatmap, heatmap_size: spec.heatmap_size, orientation: [0.6, 0.8], kappa_raw: 0.5 };
+    let peaked = head(two_bumps(spec.heatmap_size));
+    // A weak model's answer: mass spread over the whole plan.
+    let diffuse = head((0..spec.heatmap_size.pow(2)).map(|i| ((i * 7919 % 1000) as f32) * 1e-3).collect());
     let params = PostParams { suppression_radius_m: 2.0, ambiguity_ratio: 0.5 };
     let mut g = c.benchmark_group("postprocess");
-    for (name, options) in [
-        ("pose_only", Options { top_k: 0, heatmap_size: 0 }),
-        ("top_5", Options { top_k: 5, heatmap_size: 0 }),
-        ("top_5_heatmap_64", Options { top_k: 5, heatmap_size: 64 }),
-    ] {
-        g.bench_with_input(BenchmarkId::new(format!("heatmap_{}", spec.heatmap_size), name), &options, |b, o| {
-            b.iter(|| postprocess(&out, &spec, &geometry, 20.0, &params, o))
-        });
+    // A 1600x1200 plan at 20 px/m (the 2 m suppression radius is ~5 cells),
+    // and the demo plan, 474x512 at 48.5 px/m (~36 cells): the peak
+    // suppression costs grow with the radius in cells squared.
+    for (plan, w, h, ppm) in [("plan_1600x1200_20ppm", 1600, 1200, 20.0), ("demo_474x512_48ppm", 474, 512, 48.48)] {
+        let geometry = Geometry::new(w, h, spec.floorplan_size);
+        for (name, out, options) in [
+            ("pose_only", &peaked, Options { top_k: 0, heatmap_size: 0 }),
+            ("top_5", &peaked, Options { top_k: 5, heatmap_size: 0 }),
+            ("top_5_heatmap_64", &peaked, Options { top_k: 5, heatmap_size: 64 }),
+            ("diffuse_pose_only", &diffuse, Options { top_k: 0, heatmap_size: 0 }),
+        ] {
+            g.bench_with_input(BenchmarkId::new(plan, name), &options, |b, o| {
+                b.iter(|| postprocess(out, &spec, &geometry, ppm, &params, o))
+            });
+        }
     }
     g.finish();
 }
