@@ -45,8 +45,10 @@ pub struct Config {
 
     /// Frames that may wait for a worker beyond those running. Past it,
     /// requests are refused at once with RESOURCE_EXHAUSTED: a longer queue
-    /// only trades refusals for latency.
-    #[arg(long, env = "FLOORLOC_QUEUE_CAPACITY", default_value_t = 16)]
+    /// only trades refusals for latency. Measured at 10x overload on 2
+    /// workers: a queue of 16 let accepted frames' p99 reach 10.8x the
+    /// unloaded p99, a queue of 2 kept it at 2.3x with the same throughput.
+    #[arg(long, env = "FLOORLOC_QUEUE_CAPACITY", default_value_t = 2)]
     pub queue_capacity: usize,
 
     /// Most queued frames one worker runs together (1 = no batching).
@@ -223,7 +225,7 @@ mod tests {
         let c = Config::for_paths("m", "d");
         assert_eq!(c.listen.to_string(), "127.0.0.1:50051");
         assert_eq!(c.metrics_listen.to_string(), "127.0.0.1:9464");
-        assert_eq!(c.queue_capacity, 16);
+        assert_eq!(c.queue_capacity, 2);
         assert!(c.preload_tokens);
         assert_eq!(c.frame_limits().max_bytes, 8 * MIB);
     }
