@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from . import config as configs
-from .data import Batcher, build_pool
+from .data import Batcher, build_pool, frames_to_tensor
 from .losses import total_loss
 from .model import SLoFT
 
@@ -68,8 +68,6 @@ def quick_val(model: SLoFT, pool, cfg, device, seed: int = 1) -> dict:
     errs, yerrs = [], []
     for fs in pool:
         plan = torch.from_numpy(fs.plan)[None].to(device)
-        from .data import frames_to_tensor
-
         img = frames_to_tensor(fs.frames[0, -1:], cfg.image.size, cfg.mean, cfg.std).to(device)
         heat, orient, _ = model(img, plan)
         h = heat[0, 0].cpu().numpy()
