@@ -47,6 +47,7 @@ class ModelConfig:
     aggregator_heads: int
     aggregator_mlp_ratio: float
     yaw_bins: int = 12  # orientation hypotheses per floorplan cell
+    room_classes: int = 10  # the synthetic world's 9 room types + "no room"
     dropout: float = 0.1
     max_frames: int = 7
     kappa_scale: float = 64.0

@@ -48,7 +48,9 @@ def view_to_input_uint8(view: np.ndarray, size: int) -> np.ndarray:
     return np.asarray(img)
 
 
-def make_floor_sample(seed: int, split: str, cfg: ModelConfig, walks: int, frames: int) -> FloorSample:
+def _floor_and_plan(seed: int, split: str, cfg: ModelConfig):
+    """The floor of a seed and its plan as the pool renders it; returns the
+    rng, positioned for drawing the walks."""
     floor = world.make_floor(seed)
     rng = np.random.default_rng([seed, SPLIT_SALT[split]])
     rotation = float(rng.choice([0.0, 90.0, 180.0, 270.0]))
@@ -56,6 +58,45 @@ def make_floor_sample(seed: int, split: str, cfg: ModelConfig, walks: int, frame
     # input so the downscale (and what it does to labels and thin lines) varies
     ppm = float(rng.uniform(1.0, 3.0)) * cfg.floorplan.size / max(floor.width, floor.height)
     plan = world.render_plan(floor, rng, ppm=ppm, rotation_deg=rotation)
+    return floor, plan, rng
+
+
+OUTSIDE = len(world.ROOM_TYPES)  # room-map class of walls' outside, padding, no room
+
+
+def room_map(seed: int, split: str, cfg: ModelConfig) -> np.ndarray:
+    """uint8 [Sf, Sf]: the room type under every preprocessed floorplan pixel
+    of the pool's plan of this floor (OUTSIDE where there is no room)."""
+    floor, plan, _ = _floor_and_plan(seed, split, cfg)
+    sf = cfg.floorplan.size
+    geo = letterbox_geometry(plan.size[0], plan.size[1], sf)
+    c = (np.arange(sf) + 0.5) / geo.scale
+    px = np.stack(np.meshgrid(c, c, indexing="xy"), -1).reshape(-1, 2)  # (x, y) original plan px
+    xy_m = plan.to_world(px)
+    ix, iy = np.floor(xy_m[:, 0] * 10).astype(int), np.floor(xy_m[:, 1] * 10).astype(int)
+    gh, gw = floor.grid.shape
+    inside = (ix >= 0) & (iy >= 0) & (ix < gw) & (iy < gh)
+    room = np.full(px.shape[0], -1, np.int64)
+    room[inside] = floor.grid[iy[inside], ix[inside]]
+    types = np.array([r.type_index for r in floor.rooms] + [OUTSIDE], np.uint8)
+    out = types[room].reshape(sf, sf)  # room -1 picks OUTSIDE
+    out[geo.height:, :] = OUTSIDE
+    out[:, geo.width:] = OUTSIDE
+    return out
+
+
+def build_room_maps(split: str, floors: int, cfg: ModelConfig, progress: bool = True) -> np.ndarray:
+    seeds = world.split_seeds(split, floors)
+    it = seeds
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(seeds, desc=f"{split} room maps", unit="floor")
+    return np.stack([room_map(s, split, cfg) for s in it])
+
+
+def make_floor_sample(seed: int, split: str, cfg: ModelConfig, walks: int, frames: int) -> FloorSample:
+    floor, plan, rng = _floor_and_plan(seed, split, cfg)
     sf = cfg.floorplan.size
     tensor, geo = preprocess(plan.image, sf, cfg.mean, cfg.std)
     valid = np.zeros((sf, sf), bool)
@@ -147,8 +188,8 @@ def plan_affine(s: int, xy: np.ndarray, yaw: np.ndarray, rng: np.random.Generato
     return np.concatenate([inv, b[:, None]], axis=1), new_xy.astype(np.float32), (yaw + theta).astype(np.float32)
 
 
-def warp_plans(plans: torch.Tensor, thetas: list) -> torch.Tensor:
-    """Applies the plan_affine thetas (None = identity) to [P,3,S,S] plans."""
+def warp_plans(plans: torch.Tensor, thetas: list, mode: str = "bilinear") -> torch.Tensor:
+    """Applies the plan_affine thetas (None = identity) to [P,C,S,S] plans."""
     idx = [i for i, th in enumerate(thetas) if th is not None]
     if not idx:
         return plans
@@ -156,15 +197,20 @@ def warp_plans(plans: torch.Tensor, thetas: list) -> torch.Tensor:
     sub = plans[idx]
     grid = F.affine_grid(th, list(sub.shape), align_corners=False)
     out = plans.clone()
-    out[idx] = F.grid_sample(sub, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    out[idx] = F.grid_sample(sub, grid, mode=mode, padding_mode="zeros", align_corners=False)
     return out
 
 
 class Batcher:
     """Draws single-frame and sequence batches from a pool."""
 
-    def __init__(self, pool: list[FloorSample], cfg: ModelConfig, seed: int, augment: bool = True):
-        self.pool, self.cfg, self.augment = pool, cfg, augment
+    def __init__(self, pool: list[FloorSample], cfg: ModelConfig, seed: int, augment: bool = True,
+                 rooms: np.ndarray | None = None):
+        """rooms: the pool's room maps (build_room_maps), for the auxiliary
+        room-type targets; None leaves them out of the batches."""
+        if rooms is not None and cfg.room_classes != OUTSIDE + 1:
+            raise ValueError(f"room maps have {OUTSIDE + 1} classes, the model {cfg.room_classes}")
+        self.pool, self.cfg, self.augment, self.rooms = pool, cfg, augment, rooms
         self.rng = np.random.default_rng(seed)
 
     def batch(self, plans: int, frames_per_plan: int, seq_len: int = 1) -> dict:
@@ -173,6 +219,7 @@ class Batcher:
         cfg, rng = self.cfg, self.rng
         idx = rng.choice(len(self.pool), plans, replace=False)
         plan_t, valid_t, frames, xy, yaw, plan_of, thetas = [], [], [], [], [], [], []
+        frame_room, room_maps = [], []
         for pi, i in enumerate(idx):
             fs = self.pool[i]
             n_walks, n_t = fs.xy.shape[:2]
@@ -180,6 +227,10 @@ class Batcher:
             t = rng.integers(seq_len - 1, n_t, frames_per_plan)
             sel_xy = fs.xy[w, t]
             sel_yaw = fs.yaw[w, t]
+            if self.rooms is not None:
+                ij = np.clip(sel_xy.astype(int), 0, fs.plan.shape[-1] - 1)
+                frame_room.append(self.rooms[i][ij[:, 1], ij[:, 0]])
+                room_maps.append(self.rooms[i])
             theta = None
             if self.augment and rng.random() < 0.8:
                 theta, sel_xy, sel_yaw = plan_affine(fs.plan.shape[-1], sel_xy, sel_yaw, rng, fs.valid)
@@ -199,7 +250,16 @@ class Batcher:
         if self.augment:
             f = augment_frames(f, rng, cfg.mean, cfg.std, hw)
         plan_of = torch.tensor(plan_of)
-        return {
+        out = {}
+        if self.rooms is not None:
+            # the room map warped like its plan (nearest), read at token centres
+            maps = torch.from_numpy(np.stack(room_maps)).float()[:, None]
+            warped = warp_plans(maps + 1.0, thetas, mode="nearest")[:, 0]  # 0 = moved in from outside
+            r = cfg.floorplan.patch
+            cells = warped[:, r // 2::r, r // 2::r].round().long() - 1
+            out["plan_rooms"] = cells.masked_fill(cells < 0, OUTSIDE).flatten(1)  # [P, g*g]
+            out["frame_room"] = torch.from_numpy(np.concatenate(frame_room)).long()  # [B]
+        return out | {
             "plans": warp_plans(torch.from_numpy(np.stack(plan_t)), thetas),
             "plan_of": plan_of,
             "frames": f.reshape(b, m, *f.shape[1:]),

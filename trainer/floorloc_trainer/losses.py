@@ -9,7 +9,11 @@ Additions, documented in the README: a softmax cross-entropy on the heatmap
 (the service reads the heatmap as a distribution, so its peak probability
 must be calibrated), and, at the ground-truth cell, the von Mises term on
 that cell's yaw and a cross-entropy on its yaw-bin distribution, which give
-the orientation head a signal even while the position is still wrong.
+the orientation head a signal even while the position is still wrong; a
+cross-entropy at token-cell resolution on the cell logits and on the raw
+match scores (a coarse target the matching can learn first); and, when the
+batch has room maps, room-type cross-entropies for every floorplan token and
+for the view (the semantic match's two classifiers, model.Fusion).
 """
 from __future__ import annotations
 
@@ -85,9 +89,10 @@ def smooth_weight(step: int, total: int, w0: float) -> float:
 
 
 def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, step: int,
-               total_steps: int, sigma: float, weights: dict | None = None) -> tuple[torch.Tensor, dict]:
-    w = {"focal": 1.0, "ce": 1.0, "vm": 0.5, "vm_cell": 0.5, "yaw_bins": 1.0, "smooth": 1.0, "norm": 0.1} \
-        | (weights or {})
+               total_steps: int, sigma: float, weights: dict | None = None,
+               cell_sigma: float = 1.0) -> tuple[torch.Tensor, dict]:
+    w = {"focal": 1.0, "ce": 1.0, "vm": 0.5, "vm_cell": 0.5, "yaw_bins": 1.0, "smooth": 1.0, "norm": 0.1,
+         "cell": 1.0, "match": 0.5, "plan_room": 2.0, "img_room": 1.0} | (weights or {})
     heat, orient, kappa, extra = out["heatmap"], out["orientation"], out["kappa"], out["extra"]
     size = heat.shape[-1]
     target = gaussian_target(batch["xy"], size, sigma)
@@ -110,6 +115,17 @@ def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, 
         "smooth": laplacian_smoothness(heat),
         "norm": ((extra["d"].norm(dim=-1) - 1) ** 2).mean() + ((d_gt.norm(dim=-1) - 1) ** 2).mean(),
     }
+    if "cell" in extra:
+        # the position distribution over token cells, and the pure match
+        # scores alone, against a Gaussian of cell_sigma cells
+        r = size // g
+        cell_target = gaussian_target(batch["xy"] / r, g, cell_sigma)
+        cell_valid = valid[:, :, r // 2::r, r // 2::r]
+        terms["cell"] = heatmap_cross_entropy(extra["cell"], cell_target, cell_valid)
+        terms["match"] = heatmap_cross_entropy(extra["match"], cell_target, cell_valid)
+    if "img_room" in extra and "plan_rooms" in batch:
+        terms["plan_room"] = F.cross_entropy(extra["plan_room"].flatten(0, 1), batch["plan_rooms"].flatten())
+        terms["img_room"] = F.cross_entropy(extra["img_room"], batch["frame_room"])
     sw = smooth_weight(step, total_steps, w["smooth"])
     loss = sum((sw if name == "smooth" else w[name]) * v for name, v in terms.items())
     return loss, {k2: float(v.detach()) for k2, v in terms.items()}

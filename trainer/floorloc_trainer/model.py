@@ -13,6 +13,19 @@ from torch import nn
 from .config import EncoderConfig, ModelConfig
 
 
+def softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """softmax written as exp(x - logsumexp(x)). The same function as
+    torch.softmax, but it exports as elementwise ops and reductions: tract's
+    Softmax op pays a fixed cost per row, which made the many short rows of
+    this model (per-cell yaw bins, sub-cell pixels, room types, attention
+    over a few frames) cost tens of milliseconds."""
+    return torch.exp(x - torch.logsumexp(x, dim=dim, keepdim=True))
+
+
+def log_softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
+    return x - torch.logsumexp(x, dim=dim, keepdim=True)
+
+
 class Attention(nn.Module):
     """Multi-head attention with explicit matmuls (exports to plain ONNX ops)."""
 
@@ -37,9 +50,37 @@ class Attention(nn.Module):
         q = self.q(x).reshape(b, lq, h, d).transpose(1, 2)
         k = self.k(memory).reshape(b, lk, h, d).permute(0, 2, 3, 1)
         v = self.v(memory).reshape(b, lk, h, d).transpose(1, 2)
-        att = torch.softmax(torch.matmul(q, k) * (1.0 / math.sqrt(d)), dim=-1)
+        att = softmax(torch.matmul(q, k) * (1.0 / math.sqrt(d)), dim=-1)
         y = torch.matmul(self.drop(att), v).transpose(1, 2).reshape(b, lq, c)
         return self.out(y)
+
+    def forward_folded(self, x: torch.Tensor, memory: torch.Tensor, group: int = 1) -> torch.Tensor:
+        """The same attention for a few queries over many memory tokens, with
+        the key and value projections moved to the query side:
+
+            score_h(i) = (Wq_h x + bq_h) . (Wk_h m_i + bk_h)
+                       = (Wk_h^T (Wq_h x + bq_h)) . m_i + const(x)
+            out_h      = sum_i a_i (Wv_h m_i + bv_h) = Wv_h (sum_i a_i m_i) + bv_h
+
+        (the constant cancels in the softmax, the weights sum to one). Nothing
+        is projected per memory token, so the cost is O(L h c) instead of
+        O(L c^2): the fusion stage never re-projects the floorplan tokens.
+
+        x [B*group, lq, c] against memory [B, L, c]: `group` consecutive
+        query rows share one memory (the training path's shared floorplans).
+        """
+        n, lq, c = x.shape
+        b, lk = memory.shape[0], memory.shape[1]
+        h = self.heads
+        d = c // h
+        # per head one [rows, d] x [d, c] matmul (not one tiny matmul per row)
+        q = self.q(x).reshape(n * lq, h, d).transpose(0, 1)  # [h, rows, d]
+        qk = torch.matmul(q, self.k.weight.reshape(h, d, c))  # [h, rows, c]
+        qk = qk.transpose(0, 1).reshape(b, group * lq * h, c)
+        att = softmax(torch.matmul(qk, memory.transpose(1, 2)) * (1.0 / math.sqrt(d)), dim=-1)
+        pooled = torch.matmul(self.drop(att), memory).reshape(n * lq, h, c).transpose(0, 1)  # [h, rows, c]
+        y = torch.matmul(pooled, self.v.weight.reshape(h, d, c).transpose(1, 2))  # [h, rows, d]
+        return self.out(y.transpose(0, 1).reshape(n, lq, c) + self.v.bias)
 
 
 class Mlp(nn.Module):
@@ -74,6 +115,15 @@ class SelfBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.ln1(x)
         a = self.attn(y, y)
+        x = x + self.drop(a * self.ls1 if self.ls1 is not None else a)
+        m = self.mlp(self.ln2(x))
+        return x + self.drop(m * self.ls2 if self.ls2 is not None else m)
+
+    def forward_query(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        """The block for the rows x only, attending over memory (which holds
+        x's rows among others): the rows of memory that are not queried
+        are never projected (Attention.forward_folded)."""
+        a = self.attn.forward_folded(self.ln1(x), self.ln1(memory))
         x = x + self.drop(a * self.ls1 if self.ls1 is not None else a)
         m = self.mlp(self.ln2(x))
         return x + self.drop(m * self.ls2 if self.ls2 is not None else m)
@@ -184,13 +234,11 @@ class DecoderLayer(nn.Module):
 
     def forward(self, q: torch.Tensor, img: torch.Tensor, plan: torch.Tensor, repeat: int = 1) -> torch.Tensor:
         """repeat (training only): plan holds each distinct floorplan once and
-        `repeat` consecutive query rows share it; their single queries then
-        attend to it together as `repeat` query rows, which is the same
-        computation without copying the floorplan tokens."""
-        q = q + self.drop(self.att_img(self.ln_img(q), img))
-        n, _, c = q.shape
-        a = self.att_plan(self.ln_plan(q).reshape(n // repeat, repeat, c), plan)
-        q = q + self.drop(a.reshape(n, 1, c))
+        `repeat` consecutive query rows share it (no copies of its tokens).
+        Both attentions are the folded form (Attention.forward_folded): one
+        query never pays for projecting thousands of tokens."""
+        q = q + self.drop(self.att_img.forward_folded(self.ln_img(q), img))
+        q = q + self.drop(self.att_plan.forward_folded(self.ln_plan(q), plan, group=repeat))
         return q + self.drop(self.ffn(self.ln_ffn(q)))
 
 
@@ -206,10 +254,22 @@ class Fusion(nn.Module):
     floorplan tokens modulated by the query (FiLM) feed 3x3 conv + BN + ReLU
     blocks at token-grid resolution.
 
-    Position head: a 1x1 conv predicts r*r sub-cell logits per cell that a
-    depth-to-space reshape lays out at full floorplan resolution (this
-    replaces bilinear upsampling, whose Resize op dominated the per-frame
-    cost in tract, with one matmul and a transpose).
+    Position head, factorised: a cell logit (the match log-sum-exp plus a
+    learned refinement) and, per cell, r*r sub-cell log-probabilities (a
+    log-softmax over the cell's pixels); their sum, laid out at full
+    floorplan resolution by a depth-to-space reshape, is the heatmap. So the
+    heatmap's softmax is P(cell) x P(pixel | cell): the cell distribution is
+    learned at token resolution, where the matching happens, and the
+    upsampling is one matmul and a transpose (bilinear Resize dominated the
+    per-frame cost in tract).
+
+    Semantic match: the room type in view (a linear classifier on the mean
+    image token, softmax over the world's room types plus "no room") and the
+    room type under every floorplan token (a linear classifier per token)
+    give log P(same type) per cell, an input of the conv blocks and a term of
+    the cell logit. Both classifiers are supervised during training (the
+    room-type losses), so "which rooms look like this view" is learned in a
+    few hundred steps and the matching refines it within the room.
 
     Orientation head, per cell: a distribution over the yaw bins (the match
     scores refined by the conv blocks), its mean direction passed through
@@ -232,22 +292,27 @@ class Fusion(nn.Module):
         self.plan_in = nn.Conv2d(c, ch, 1)
         self.film = nn.Linear(c, 2 * ch)
         self.bin_q = nn.Linear(c, self.bins * c)
+        self.img_room = nn.Linear(c, cfg.room_classes)
+        self.plan_room = nn.Linear(c, cfg.room_classes)
         k = self.bins
-        blocks = [conv_bn(ch + k + 1, ch)] + [conv_bn(ch, ch) for _ in range(cfg.head_blocks - 1)]
+        blocks = [conv_bn(ch + k + 2, ch)] + [conv_bn(ch, ch) for _ in range(cfg.head_blocks - 1)]
         self.blocks = nn.Sequential(*blocks)
+        self.cell_refine = nn.Conv2d(ch, 1, 1)
         self.heat = nn.Conv2d(ch, self.r * self.r, 1)
         self.yaw_refine = nn.Conv2d(ch, k, 1)
         self.dir_refine = nn.Conv2d(ch, 2, 1)
         self.kappa_head = nn.Conv2d(ch, 1, 1)
         theta = torch.arange(k, dtype=torch.float32) * (2 * math.pi / k)
         self.register_buffer("bin_dirs", torch.stack([torch.cos(theta), torch.sin(theta)], dim=1))  # [k, 2]
-        # priors: a peak probability of ~1 % per cell before training (focal
-        # loss practice), a vague yaw (kappa ~ 1), refinements starting at zero
-        nn.init.constant_(self.heat.bias, -4.6)
-        for m in (self.yaw_refine, self.dir_refine):
+        # priors: uniform sub-cell positions, a vague yaw (kappa ~ 1),
+        # refinements starting at zero
+        for m in (self.cell_refine, self.heat, self.yaw_refine, self.dir_refine):
             nn.init.zeros_(m.weight)
             nn.init.zeros_(m.bias)
         nn.init.constant_(self.kappa_head.bias, math.log(1.0 / (cfg.kappa_scale - 1.0)))
+        # a pixel probability of ~1 % before training (focal loss practice):
+        # match ~ log(yaw_bins), sub-cell log-probabilities ~ -log(r*r)
+        nn.init.constant_(self.cell_refine.bias, -4.6 - math.log(k) + math.log(self.r * self.r))
 
     def forward(self, img: torch.Tensor, plan: torch.Tensor, per_cell: bool = False, repeat: int = 1):
         """repeat (training only): plan holds each distinct floorplan once and
@@ -265,27 +330,45 @@ class Fusion(nn.Module):
         x = x * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
         v = self.bin_q(q).reshape(p, repeat * k, c)
         scores = (torch.matmul(v, plan.transpose(1, 2)) * (1.0 / math.sqrt(c))).reshape(n, k, g, g)
-        x = torch.cat([x, scores, torch.logsumexp(scores, dim=1, keepdim=True)], dim=1)
-        x = self.blocks(x)
-        sub = self.heat(x)  # [n, r*r, g, g]
+        match = torch.logsumexp(scores, dim=1, keepdim=True)  # [n, 1, g, g]
+        # semantic match: P(the cell's room type = the room type in view)
+        img_room = self.img_room(img.mean(dim=1))  # [n, T]
+        plan_room = self.plan_room(plan)  # [p, g*g, T]
+        p_img = softmax(img_room, dim=1).reshape(p, repeat, -1).transpose(1, 2)  # [p, T, repeat]
+        same = torch.matmul(softmax(plan_room, dim=2), p_img)  # [p, g*g, repeat]
+        sem = torch.log(same.transpose(1, 2).reshape(n, 1, g, g) + 1e-4)
+        x = self.blocks(torch.cat([x, scores, match, sem], dim=1))
+        cell = match + sem + self.cell_refine(x)  # [n, 1, g, g]
+        sub = cell + log_softmax(self.heat(x), dim=1)  # [n, r*r, g, g]
         heat = sub.reshape(n, r, r, g, g).permute(0, 3, 1, 4, 2).reshape(n, 1, g * r, g * r)
-        # per-cell position weights = softmax over cells of the cell's total mass
-        w = torch.softmax(torch.logsumexp(sub, dim=1).reshape(n, g * g), dim=1)[:, :, None]  # [n, g*g, 1]
+        # per-cell position weights = softmax over cells of the cell logits
+        w = softmax(cell.reshape(n, g * g), dim=1)[:, :, None]  # [n, g*g, 1]
         yaw_logits = (scores + self.yaw_refine(x)).reshape(n, k, g * g).transpose(1, 2)  # [n, g*g, k]
-        mean_dir = torch.matmul(torch.softmax(yaw_logits, dim=2), self.bin_dirs)  # [n, g*g, 2]
+        mean_dir = torch.matmul(softmax(yaw_logits, dim=2), self.bin_dirs)  # [n, g*g, 2]
         d_cell = torch.tanh(mean_dir + self.dir_refine(x).reshape(n, 2, g * g).transpose(1, 2))
         d = (w * d_cell).sum(dim=1)  # [n, 2]
         orientation = d / torch.sqrt((d * d).sum(dim=1, keepdim=True) + 1e-8)
         k_cell = self.kappa_head(x).reshape(n, g * g)
         kappa = torch.sigmoid((w[:, :, 0] * k_cell).sum(dim=1, keepdim=True))
         if per_cell:
-            return heat, orientation, kappa, {"d": d, "d_cell": d_cell, "k_cell": k_cell, "yaw_logits": yaw_logits}
+            return heat, orientation, kappa, {"d": d, "d_cell": d_cell, "k_cell": k_cell, "yaw_logits": yaw_logits,
+                                              "cell": cell, "match": match, "img_room": img_room,
+                                              "plan_room": plan_room}
         return heat, orientation, kappa
 
 
 class SequenceAggregator(nn.Module):
-    """Alternating spatial (over a frame's tokens) and temporal (over frames,
-    per token) self-attention; returns the last frame's enriched tokens.
+    """Alternating temporal (per token position, over the frames) and spatial
+    (over a frame's tokens) attention; returns the last frame's enriched
+    tokens.
+
+    Only the last frame's tokens go on, so only they are queried: in the
+    temporal layer each of its tokens attends over the same token position
+    in all frames (itself included), and the spatial layer then runs on that
+    one frame. The earlier frames are read, never rewritten, which makes a
+    7-frame call cost about one frame's spatial layer plus a cheap temporal
+    read instead of seven spatial layers (a SEQUENCE frame should cost little
+    more than a SINGLE one).
 
     No relative poses are known, so frames carry no order embedding except a
     marker on the frame being localized (the last one). Residual branches
@@ -305,11 +388,13 @@ class SequenceAggregator(nn.Module):
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         b, m, k, c = frames.shape
-        x = torch.cat([frames[:, :-1], frames[:, -1:] + self.target], dim=1)
+        past = frames[:, :-1]  # [b, m-1, k, c]
+        last = frames[:, -1] + self.target[:, 0]  # [b, k, c]
         for sp, tp in zip(self.spatial, self.temporal):
-            x = sp(x.reshape(b * m, k, c)).reshape(b, m, k, c)
-            x = tp(x.transpose(1, 2).reshape(b * k, m, c)).reshape(b, k, m, c).transpose(1, 2)
-        return x[:, -1]
+            seq = torch.cat([past, last[:, None]], dim=1).transpose(1, 2).reshape(b * k, m, c)
+            last = tp.forward_query(last.reshape(b * k, 1, c), seq).reshape(b, k, c)
+            last = sp(last)
+        return last
 
 
 class SLoFT(nn.Module):

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from . import config as configs
-from .data import Batcher, build_pool, frames_to_tensor
+from .data import Batcher, build_pool, build_room_maps, frames_to_tensor
 from .losses import total_loss
 from .model import SLoFT
 
@@ -43,6 +43,19 @@ def forward(model: SLoFT, batch: dict, device) -> dict:
     img = model.aggregator(img_tok) if batch.get("sequence") else img_tok[:, -1]
     heat, orient, kappa, extra = model.fusion(img, plan_tok, per_cell=True, repeat=b // plans.shape[0])
     return {"heatmap": heat, "orientation": orient, "kappa": kappa, "extra": extra}
+
+
+def load_or_build_rooms(split: str, floors: int, cfg, cache_dir: Path | None) -> np.ndarray:
+    if cache_dir:
+        path = cache_dir / f"rooms-{cfg.name}-{split}-{floors}.npy"
+        if path.exists():
+            return np.load(path)
+    rooms = build_room_maps(split, floors, cfg)
+    if cache_dir:
+        tmp = cache_dir / f"rooms-{cfg.name}-{split}-{floors}.tmp.npy"
+        np.save(tmp, rooms)
+        os.replace(tmp, path)
+    return rooms
 
 
 def load_or_build_pool(split: str, floors: int, cfg, walks: int, cache_dir: Path | None):
@@ -99,6 +112,8 @@ def main(argv=None):
     ap.add_argument("--weight-decay", type=float, default=0.05)
     ap.add_argument("--warmup", type=int, default=150)
     ap.add_argument("--sigma", type=float, default=2.0, help="target Gaussian sigma, plan input pixels")
+    ap.add_argument("--cell-sigma", type=float, default=1.0, help="coarse target Gaussian sigma, token cells")
+    ap.add_argument("--aux", type=int, default=1, help="1: room-type losses on the semantic match's classifiers")
     ap.add_argument("--seq-from", type=float, default=0.6,
                     help="fraction of training after which every other step is a sequence batch")
     ap.add_argument("--val-every", type=int, default=250)
@@ -125,6 +140,7 @@ def main(argv=None):
     t0 = time.time()
     train_pool = load_or_build_pool("train", args.floors, cfg, args.walks, cache)
     val_pool = load_or_build_pool("val", args.val_floors, cfg, 1, cache)
+    rooms = load_or_build_rooms("train", args.floors, cfg, cache) if args.aux else None
     gen_s = time.time() - t0
     print(f"pools ready in {gen_s:.0f}s: {len(train_pool)} train floors, {len(val_pool)} val floors")
 
@@ -133,7 +149,7 @@ def main(argv=None):
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "pos" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.99))
-    batcher = Batcher(train_pool, cfg, seed=args.seed)
+    batcher = Batcher(train_pool, cfg, seed=args.seed, rooms=rooms)
     start, elapsed_before = 0, 0.0
     if args.resume:
         state = torch.load(args.resume, map_location=device, weights_only=False)
@@ -161,18 +177,20 @@ def main(argv=None):
             batch["sequence"] = True
         else:
             batch = batcher.batch(args.batch_plans, args.frames_per_plan)
-        for k in ("xy", "yaw", "valid"):
-            batch[k] = batch[k].to(device)
+        for k in ("xy", "yaw", "valid", "plan_rooms", "frame_room"):
+            if k in batch:
+                batch[k] = batch[k].to(device)
         outs = forward(model, batch, device)
-        loss, terms = total_loss(outs, batch, cfg.kappa_scale, cfg.kappa_offset, step, args.steps, args.sigma)
+        loss, terms = total_loss(outs, batch, cfg.kappa_scale, cfg.kappa_offset, step, args.steps, args.sigma,
+                                 cell_sigma=args.cell_sigma)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), 2.0)
         opt.step()
         frames_done += batch["frames"].shape[0] * batch["frames"].shape[1]
         fps = frames_done / max(1e-6, time.time() - t_train)
-        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", ce=f"{terms['ce']:.2f}", vm=f"{terms['vm']:.2f}",
-                        fps=f"{fps:.0f}")
+        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", cell=f"{terms['cell']:.2f}", vm=f"{terms['vm']:.2f}",
+                        room=f"{terms.get('img_room', 0.0):.2f}", fps=f"{fps:.0f}")
         rec = {"step": step, "loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"], "grad_norm": float(gn),
                "seq": sequence, **terms}
         done = step + 1

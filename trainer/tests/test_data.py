@@ -44,3 +44,17 @@ def test_config_token_grids_divide_the_inputs():
     for cfg in (config.tiny(), config.paper()):
         for enc in (cfg.floorplan, cfg.image):
             assert enc.size % enc.patch == 0
+
+
+def test_room_map_marks_every_ground_truth_pose_inside_a_room():
+    from floorloc_trainer import data, world
+
+    cfg = config.tiny()
+    seed = world.split_seeds("val", 1)[0]
+    fs = data.make_floor_sample(seed, "val", cfg, walks=1, frames=7)
+    rooms = data.room_map(seed, "val", cfg)
+    assert rooms.shape == (cfg.floorplan.size, cfg.floorplan.size)
+    ij = fs.xy.reshape(-1, 2).astype(int)
+    assert (rooms[ij[:, 1], ij[:, 0]] != data.OUTSIDE).all()
+    assert (rooms[~fs.valid] == data.OUTSIDE).all()  # padding is outside
+    assert len(set(rooms[fs.valid].tolist()) - {data.OUTSIDE}) >= 2  # several room types

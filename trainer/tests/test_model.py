@@ -75,3 +75,29 @@ def test_shared_floorplan_training_path_equals_the_exported_path():
         b = m.fusion(img, plans, repeat=3)
     for x, y in zip(a, b):
         assert torch.allclose(x, y, atol=1e-5)
+
+
+def test_folded_attention_equals_standard_attention():
+    from floorloc_trainer.model import Attention
+
+    torch.manual_seed(0)
+    att = Attention(96, 4).eval()
+    x, mem = torch.randn(6, 1, 96), torch.randn(2, 300, 96)
+    with torch.no_grad():
+        ref = att(x, mem.repeat_interleave(3, dim=0))
+        got = att.forward_folded(x, mem, group=3)
+    assert torch.allclose(ref, got, atol=1e-5)
+
+
+def test_heatmap_softmax_factorises_into_cell_and_sub_cell():
+    cfg = config.tiny()
+    m = SLoFT(cfg).eval()
+    for p in m.fusion.parameters():  # a trained-looking, non-uniform head
+        torch.nn.init.normal_(p, std=0.1)
+    g, r = cfg.floorplan.grid, cfg.floorplan.patch
+    with torch.no_grad():
+        heat, _, _, extra = m.fusion(torch.randn(2, cfg.image.tokens, cfg.dim),
+                                     torch.randn(2, cfg.floorplan.tokens, cfg.dim), per_cell=True)
+    p_pix = torch.softmax(heat.flatten(1), dim=1).reshape(2, g, r, g, r).sum(dim=(2, 4))  # mass per cell
+    p_cell = torch.softmax(extra["cell"].flatten(1), dim=1).reshape(2, g, g)
+    assert torch.allclose(p_pix, p_cell, atol=1e-5)
