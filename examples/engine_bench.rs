@@ -8,9 +8,13 @@
 //! Protocol: it prints one JSON line `{"ready": ...}`, then answers each
 //! `run STAGE REPS` with `{"stage": STAGE, "ms": [...]}`; `quit` or end of
 //! input stops it. STAGE is floorplan_encoder, image_encoder,
-//! sequence_aggregator (max_frames frames) or fusion.
+//! sequence_aggregator (max_frames frames), fusion, or postprocess (the
+//! server's post-processing of the fusion stage's answer on these inputs).
 //!
-//!     cargo run --release --example engine_bench -- models/sloft-tiny
+//!     cargo run --release --example engine_bench -- models/sloft-tiny [THREADS]
+//!
+//! THREADS (default 1) is the engine's intra-op thread pool
+//! (`--intra-op-threads` of the server).
 
 use std::io::{BufRead, Write};
 use std::path::PathBuf;
@@ -18,7 +22,8 @@ use std::time::Instant;
 
 use floorloc::engine::preprocess::Geometry;
 use floorloc::engine::tract::TractEngine;
-use floorloc::engine::{Engine, ModelSpec, Preprocessed, Tokens};
+use floorloc::engine::postprocess::{postprocess, Options, PostParams};
+use floorloc::engine::{Engine, FusionOutput, Preprocessed, Tokens};
 
 /// Uniform values in [-1, 1) from a fixed xorshift, so every run times the
 /// same numbers.
@@ -39,24 +44,31 @@ struct Inputs {
     frame: Preprocessed,
     plan_tokens: Tokens,
     frame_tokens: Vec<Tokens>,
+    /// The fusion stage's answer on the first frame's tokens (postprocess input).
+    head: FusionOutput,
 }
 
 impl Inputs {
-    fn new(spec: &ModelSpec) -> Self {
+    fn new(engine: &TractEngine) -> Result<Self, Box<dyn std::error::Error>> {
+        let spec = engine.spec();
         let image = |size: usize, seed| Preprocessed {
             size,
             data: noise(3 * size * size, seed),
             geometry: Geometry::new(size as u32, size as u32, size),
         };
         let frames = spec.max_frames.max(1);
-        Inputs {
+        let plan_tokens = Tokens::new(spec.floorplan_tokens, spec.dim, noise(spec.floorplan_tokens * spec.dim, 3));
+        let frame_tokens: Vec<Tokens> = (0..frames)
+            .map(|i| Tokens::new(spec.image_tokens, spec.dim, noise(spec.image_tokens * spec.dim, 4 + i as u64)))
+            .collect();
+        let head = engine.fuse(&[(&frame_tokens[0], &plan_tokens)])?.remove(0);
+        Ok(Inputs {
             plan: image(spec.floorplan_size, 1),
             frame: image(spec.image_size, 2),
-            plan_tokens: Tokens::new(spec.floorplan_tokens, spec.dim, noise(spec.floorplan_tokens * spec.dim, 3)),
-            frame_tokens: (0..frames)
-                .map(|i| Tokens::new(spec.image_tokens, spec.dim, noise(spec.image_tokens * spec.dim, 4 + i as u64)))
-                .collect(),
-        }
+            plan_tokens,
+            frame_tokens,
+            head,
+        })
     }
 }
 
@@ -66,6 +78,15 @@ fn run_stage(engine: &TractEngine, inputs: &Inputs, stage: &str) -> Result<(), S
         "image_encoder" => engine.encode_images(&[&inputs.frame]).map(drop),
         "sequence_aggregator" => engine.aggregate(&inputs.frame_tokens.iter().collect::<Vec<_>>()).map(drop),
         "fusion" => engine.fuse(&[(&inputs.frame_tokens[0], &inputs.plan_tokens)]).map(drop),
+        "postprocess" => {
+            // The server's default parameters on the demo floorplan's
+            // geometry (474 x 512 px at 48.5 px/m), on this model's answer.
+            let head = &inputs.head;
+            let plan = Geometry::new(474, 512, engine.spec().floorplan_size);
+            let params = PostParams { suppression_radius_m: 2.0, ambiguity_ratio: 0.5 };
+            std::hint::black_box(postprocess(head, engine.spec(), &plan, 48.5, &params, &Options::default()));
+            Ok(())
+        }
         other => return Err(format!("unknown stage {other:?}")),
     };
     r.map_err(|e| e.to_string())
@@ -74,10 +95,11 @@ fn run_stage(engine: &TractEngine, inputs: &Inputs, stage: &str) -> Result<(), S
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let bundle = PathBuf::from(std::env::args().nth(1).unwrap_or_else(|| "models/sloft-tiny".into()));
     let t0 = Instant::now();
-    let engine = TractEngine::load(&bundle)?;
+    let threads: usize = std::env::args().nth(2).map_or(Ok(1), |t| t.parse())?;
+    let engine = TractEngine::load(&bundle)?.with_intra_op_threads(threads);
     let load_s = t0.elapsed().as_secs_f64();
     let spec = engine.spec().clone();
-    let inputs = Inputs::new(&spec);
+    let inputs = Inputs::new(&engine)?;
     let mut out = std::io::stdout().lock();
     let ready = serde_json::json!({
         "ready": true,

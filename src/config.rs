@@ -43,6 +43,13 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_WORKERS")]
     pub workers: Option<usize>,
 
+    /// Threads of one pool that runs the model's matrix products, shared by
+    /// all workers; 1 (the default) runs them on the worker's own thread.
+    /// More lowers a lone frame's latency and costs throughput under load
+    /// (see docs/performance.md).
+    #[arg(long, env = "FLOORLOC_INTRA_OP_THREADS", default_value_t = 1)]
+    pub intra_op_threads: usize,
+
     /// Frames that may wait for a worker beyond those running. Past it,
     /// requests are refused at once with RESOURCE_EXHAUSTED: a longer queue
     /// only trades refusals for latency. Measured at 10x overload on 2
@@ -156,6 +163,9 @@ impl Config {
 
     pub fn validate(&self) -> Result<(), ConfigError> {
         let fail = |m: &str| Err(ConfigError(m.to_string()));
+        if self.intra_op_threads == 0 {
+            return fail("--intra-op-threads must be at least 1");
+        }
         if self.workers == Some(0) {
             return fail("--workers must be at least 1");
         }
@@ -237,6 +247,9 @@ mod tests {
         c.workers = Some(0);
         assert!(c.validate().unwrap_err().to_string().contains("--workers"));
         c.workers = None;
+        c.intra_op_threads = 0;
+        assert!(c.validate().unwrap_err().to_string().contains("--intra-op-threads"));
+        c.intra_op_threads = 1;
         c.ambiguity_ratio = 0.0;
         assert!(c.validate().unwrap_err().to_string().contains("--ambiguity-ratio"));
     }

@@ -174,7 +174,8 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     let metrics_listener = bind(config.metrics_listen).await?;
     let model = config.model.clone();
     let started = std::time::Instant::now();
-    let engine = tokio::task::spawn_blocking(move || TractEngine::load(&model))
+    let threads = config.intra_op_threads;
+    let engine = tokio::task::spawn_blocking(move || TractEngine::load(&model).map(|e| e.with_intra_op_threads(threads)))
         .await
         .map_err(|e| ServeError::Io(std::io::Error::other(e)))??;
     tracing::info!(model = %crate::engine::Engine::spec(&engine).id, load_secs = started.elapsed().as_secs_f64(), "model loaded");

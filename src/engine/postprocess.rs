@@ -152,7 +152,11 @@ fn softmax_valid(logits: &[f32], grid: &Grid) -> Vec<f32> {
     let mut sum = 0.0f64;
     for r in rows() {
         for (p, l) in probs[r.clone()].iter_mut().zip(&logits[r]) {
-            *p = if l.is_nan() { 0.0 } else { (l - max).exp() };
+            // exp below e^-80 is 0 at f32 precision against the peak's 1;
+            // skipping it also avoids libm's slow subnormal/underflow path,
+            // which made a broad heatmap cost milliseconds here.
+            let d = l - max;
+            *p = if d > -80.0 { d.exp() } else { 0.0 };
             sum += f64::from(*p);
         }
     }

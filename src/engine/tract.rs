@@ -8,6 +8,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use sha2::{Digest, Sha256};
+use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
 use super::manifest::Manifest;
@@ -20,12 +21,43 @@ struct Stage {
     name: &'static str,
     plan: Plan,
     outputs: Vec<usize>,
+    /// Where the plan's matrix products run: the calling thread, or a
+    /// shared pool (TractEngine::with_intra_op_threads).
+    executor: Executor,
 }
 
 impl Stage {
+    fn new(name: &'static str, plan: Plan, outputs: Vec<usize>) -> Self {
+        Stage { name, plan, outputs, executor: Executor::SingleThread }
+    }
+
     fn run(&self, inputs: TVec<TValue>) -> Result<Vec<TValue>, EngineError> {
-        let out = self.plan.run(inputs).map_err(|e| EngineError::stage(self.name, e))?;
+        let out = multithread_tract_scope(self.executor.clone(), || self.plan.run(inputs));
+        clear_upper_vector_state();
+        let out = out.map_err(|e| EngineError::stage(self.name, e))?;
         Ok(self.outputs.iter().map(|i| out[*i].clone()).collect())
+    }
+}
+
+/// tract's AVX-512 kernels can return with the upper halves of the vector
+/// registers dirty. Until a `vzeroupper`, every legacy-SSE instruction on
+/// that thread pays a false-dependency penalty (on Intel since Skylake-SP),
+/// and the code after a stage is mostly SSE (libm's `expf`, image decode,
+/// post-processing): measured, the post-processing of one tiny-model
+/// heatmap went from about 1 ms to 9 ms on a worker thread. Clearing the
+/// state after each stage restores the plain speed.
+#[inline]
+fn clear_upper_vector_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx")]
+        unsafe fn zeroupper() {
+            std::arch::x86_64::_mm256_zeroupper();
+        }
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: AVX is present (checked at run time).
+            unsafe { zeroupper() }
+        }
     }
 }
 
@@ -71,6 +103,18 @@ impl TractEngine {
             Some(f) => Some(load_symbolic_aggregator(&file(f), ki, c)?),
         };
         Ok(TractEngine { spec, floorplan, image, aggregator, fusion })
+    }
+
+    /// Runs the matrix products of every stage on one pool of `threads`
+    /// threads shared by all callers (1: on the calling thread, the
+    /// default). Several workers then share these threads, so it trades
+    /// frames per second at high concurrency for latency at low.
+    pub fn with_intra_op_threads(mut self, threads: usize) -> Self {
+        let executor = if threads > 1 { Executor::multithread_with_name(threads, "floorloc-mm") } else { Executor::SingleThread };
+        for stage in [&mut self.floorplan, &mut self.image, &mut self.fusion].into_iter().chain(self.aggregator.as_mut()) {
+            stage.executor = executor.clone();
+        }
+        self
     }
 }
 
@@ -149,7 +193,7 @@ fn load_stage(
     let output_outlets = model.output_outlets().map_err(err)?.to_vec();
     let outputs = positions(name, &model, &output_outlets, outputs)?;
     let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
-    Ok(Stage { name, plan, outputs })
+    Ok(Stage::new(name, plan, outputs))
 }
 
 /// The aggregator takes 1..max frames: one plan with a symbolic frame count.
@@ -163,7 +207,7 @@ fn load_symbolic_aggregator(path: &Path, ki: usize, c: usize) -> Result<Stage, E
     let outlets = model.output_outlets().map_err(err)?.to_vec();
     let outputs = positions(name, &model, &outlets, &["image_tokens"])?;
     let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
-    Ok(Stage { name, plan, outputs })
+    Ok(Stage::new(name, plan, outputs))
 }
 
 fn tensor(name: &'static str, shape: &[usize], data: &[f32]) -> Result<TValue, EngineError> {
