@@ -1,16 +1,17 @@
 #!/usr/bin/env bash
 # Reproduces models/sloft-tiny/ from nothing: generate the synthetic world,
 # train (seed 0), evaluate on the test floors, export with fixtures.
-# About 75 minutes on 2 CPU cores; deterministic up to floating-point noise.
+# About 80 minutes on 2 CPU cores (training ~66 of them); deterministic up to
+# floating-point noise.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
 cd trainer
 PY=../.venv/bin/python
-STEPS="${STEPS:-1300}"
-$PY -m floorloc_trainer.train --config tiny --out runs/tiny --steps "$STEPS" --warmup 100 --val-every 200 --ckpt-every 100 --seed 0
+STEPS="${STEPS:-3200}"
+$PY -m floorloc_trainer.train --config tiny --out "${RUN:-runs/tiny}" --steps "$STEPS" --warmup 100 --val-every 200 --ckpt-every 100 --seed 0
 $PY -m floorloc_trainer.evaluate --config tiny --checkpoint runs/tiny/last.pt --out runs/tiny/eval.json
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny --checkpoint runs/tiny/last.pt --evaluation runs/tiny/eval.json \
-  --fixtures --out ../models/sloft-tiny
+  --fixtures --version "${VERSION:-0.2.0}" --out ../models/sloft-tiny
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo
