@@ -43,12 +43,13 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_WORKERS")]
     pub workers: Option<usize>,
 
-    /// Threads of one pool that runs the model's matrix products, shared by
-    /// all workers; 1 (the default) runs them on the worker's own thread.
-    /// More lowers a lone frame's latency and costs throughput under load
-    /// (see docs/performance.md).
-    #[arg(long, env = "FLOORLOC_INTRA_OP_THREADS", default_value_t = 1)]
-    pub intra_op_threads: usize,
+    /// Threads of one pool that runs the model's larger matrix products,
+    /// shared by all workers; 1 runs them on the worker's own thread.
+    /// Default: the number of cores, so a lone frame uses the whole machine.
+    /// Measured on 2 cores (docs/performance.md): 2 gave p50 12.6 ms at
+    /// concurrency 1 and 93 frames/s at 4; 1 gave 16.3 ms and 124 frames/s.
+    #[arg(long, env = "FLOORLOC_INTRA_OP_THREADS")]
+    pub intra_op_threads: Option<usize>,
 
     /// Frames that may wait for a worker beyond those running. Past it,
     /// requests are refused at once with RESOURCE_EXHAUSTED: a longer queue
@@ -163,7 +164,7 @@ impl Config {
 
     pub fn validate(&self) -> Result<(), ConfigError> {
         let fail = |m: &str| Err(ConfigError(m.to_string()));
-        if self.intra_op_threads == 0 {
+        if self.intra_op_threads == Some(0) {
             return fail("--intra-op-threads must be at least 1");
         }
         if self.workers == Some(0) {
@@ -191,6 +192,10 @@ impl Config {
             return Err(ConfigError(format!("--model {}: no manifest.json there", self.model.display())));
         }
         Ok(())
+    }
+
+    pub fn intra_op_threads(&self) -> usize {
+        self.intra_op_threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
     }
 
     pub fn workers(&self) -> usize {
@@ -247,9 +252,9 @@ mod tests {
         c.workers = Some(0);
         assert!(c.validate().unwrap_err().to_string().contains("--workers"));
         c.workers = None;
-        c.intra_op_threads = 0;
+        c.intra_op_threads = Some(0);
         assert!(c.validate().unwrap_err().to_string().contains("--intra-op-threads"));
-        c.intra_op_threads = 1;
+        c.intra_op_threads = None;
         c.ambiguity_ratio = 0.0;
         assert!(c.validate().unwrap_err().to_string().contains("--ambiguity-ratio"));
     }
