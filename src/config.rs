@@ -147,6 +147,11 @@ pub struct Config {
 #[error("invalid configuration: {0}")]
 pub struct ConfigError(pub String);
 
+/// Cores this process may use (the cgroup quota where there is one).
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 impl Config {
     /// All defaults, with a model and data directory: handy for tests.
     pub fn for_paths(model: impl Into<PathBuf>, data_dir: impl Into<PathBuf>) -> Self {
@@ -195,11 +200,11 @@ impl Config {
     }
 
     pub fn intra_op_threads(&self) -> usize {
-        self.intra_op_threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        self.intra_op_threads.unwrap_or_else(cores)
     }
 
     pub fn workers(&self) -> usize {
-        self.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        self.workers.unwrap_or_else(cores)
     }
 
     pub fn floorplan_limits(&self) -> ImageLimits {

@@ -16,6 +16,7 @@ import argparse
 import json
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -73,8 +74,6 @@ def main(argv=None):
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from pathlib import Path
-
     cfg = configs.tiny()
     cache = Path(args.cache) if args.cache else None
     train_pool = load_or_build_pool("train", 60, cfg, 2, cache)

@@ -45,33 +45,31 @@ def forward(model: SLoFT, batch: dict, device) -> dict:
     return {"heatmap": heat, "orientation": orient, "kappa": kappa, "extra": extra}
 
 
+def cached(cache_dir: Path | None, name: str, build):
+    """build() once per cache_dir/name (pickled, written atomically);
+    cache_dir None: always build."""
+    if not cache_dir:
+        return build()
+    path = cache_dir / name
+    if path.exists():
+        with open(path, "rb") as f:
+            return pickle.load(f)
+    value = build()
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(tmp, path)
+    return value
+
+
 def load_or_build_rooms(split: str, floors: int, cfg, cache_dir: Path | None) -> np.ndarray:
-    if cache_dir:
-        path = cache_dir / f"rooms-{cfg.name}-{split}-{floors}.npy"
-        if path.exists():
-            return np.load(path)
-    rooms = build_room_maps(split, floors, cfg)
-    if cache_dir:
-        tmp = cache_dir / f"rooms-{cfg.name}-{split}-{floors}.tmp.npy"
-        np.save(tmp, rooms)
-        os.replace(tmp, path)
-    return rooms
+    return cached(cache_dir, f"rooms-{cfg.name}-{split}-{floors}.pkl", lambda: build_room_maps(split, floors, cfg))
 
 
 def load_or_build_pool(split: str, floors: int, cfg, walks: int, cache_dir: Path | None):
-    if cache_dir:
-        path = cache_dir / f"pool-{cfg.name}-{split}-{floors}x{walks}.pkl"
-        if path.exists():
-            with open(path, "rb") as f:
-                return pickle.load(f)
-    pool = build_pool(split, floors, cfg, walks=walks)
-    if cache_dir:
-        cache_dir.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            pickle.dump(pool, f, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, path)
-    return pool
+    return cached(cache_dir, f"pool-{cfg.name}-{split}-{floors}x{walks}.pkl",
+                  lambda: build_pool(split, floors, cfg, walks=walks))
 
 
 @torch.no_grad()
