@@ -70,7 +70,7 @@ class Attention(nn.Module):
         query rows share one memory (the training path's shared floorplans).
         """
         n, lq, c = x.shape
-        b, lk = memory.shape[0], memory.shape[1]
+        b = memory.shape[0]
         h = self.heads
         d = c // h
         # per head one [rows, d] x [d, c] matmul (not one tiny matmul per row)
@@ -254,8 +254,8 @@ class Fusion(nn.Module):
     floorplan tokens modulated by the query (FiLM) feed 3x3 conv + BN + ReLU
     blocks at token-grid resolution.
 
-    Position head, factorised: a cell logit (the match log-sum-exp plus a
-    learned refinement) and, per cell, r*r sub-cell log-probabilities (a
+    Position head, factorised: a cell logit (the match log-sum-exp, the
+    semantic match below and a learned refinement) and, per cell, r*r sub-cell log-probabilities (a
     log-softmax over the cell's pixels); their sum, laid out at full
     floorplan resolution by a depth-to-space reshape, is the heatmap. So the
     heatmap's softmax is P(cell) x P(pixel | cell): the cell distribution is
