@@ -6,6 +6,7 @@ pub mod decode;
 pub mod manifest;
 pub mod postprocess;
 pub mod preprocess;
+pub mod resample;
 pub mod tract;
 pub mod vonmises;
 

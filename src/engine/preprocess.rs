@@ -1,10 +1,11 @@
 //! Resize with the aspect kept, normalise, pad at the top-left: the one
 //! preprocessing rule of the bundle contract, for floorplans and frames.
+//! The resize and the normalisation are one pass (`resample`).
 
-use image::imageops::FilterType;
 use image::RgbImage;
 
 use super::manifest::Normalize;
+use super::resample;
 
 /// A model input and where the original image lies inside it.
 #[derive(Debug, Clone, PartialEq)]
@@ -38,26 +39,22 @@ impl Geometry {
 
 pub fn preprocess(rgb: &RgbImage, size: usize, norm: &Normalize) -> Preprocessed {
     let geometry = Geometry::new(rgb.width(), rgb.height(), size);
-    let (rw, rh) = (geometry.resized_width, geometry.resized_height);
-    let resized;
-    let src = if (rw, rh) == rgb.dimensions() {
-        rgb
-    } else {
-        // Triangle is bilinear, antialiased when shrinking (PIL's BILINEAR).
-        resized = image::imageops::resize(rgb, rw, rh, FilterType::Triangle);
-        &resized
-    };
-    let plane = size * size;
-    let mut data = vec![norm.pad_value; 3 * plane];
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    let (rw, rh) = (geometry.resized_width as usize, geometry.resized_height as usize);
     let mul: [f32; 3] = std::array::from_fn(|c| 1.0 / (norm.scale * norm.std[c]));
     let add: [f32; 3] = std::array::from_fn(|c| -norm.mean[c] / norm.std[c]);
-    for (y, row) in src.rows().enumerate() {
-        for (x, px) in row.enumerate() {
-            let at = y * size + x;
-            for c in 0..3 {
-                data[c * plane + at] = f32::from(px[c]) * mul[c] + add[c];
+    let mut data = vec![norm.pad_value; 3 * size * size];
+    if (rw, rh) == (w, h) {
+        let plane = size * size;
+        for (y, row) in rgb.as_raw().chunks_exact(3 * w).enumerate() {
+            for (x, px) in row.chunks_exact(3).enumerate() {
+                for c in 0..3 {
+                    data[c * plane + y * size + x] = f32::from(px[c]) * mul[c] + add[c];
+                }
             }
         }
+    } else {
+        resample::resize_normalise_into(rgb.as_raw(), w, h, rw, rh, size, mul, add, &mut data);
     }
     Preprocessed { size, data, geometry }
 }

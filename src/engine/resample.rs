@@ -1,0 +1,210 @@
+//! Resize + normalise in one pass over the pixels, written for the request
+//! path: a 1280x960 camera frame shrinks to the 128-pixel model input in a
+//! fraction of what a generic resize and a separate normalise loop cost.
+//!
+//! The filter is the one the trainer's preprocessing uses (PIL's BILINEAR:
+//! a triangle whose support widens with the shrink factor, so shrinking
+//! averages instead of aliasing), separable, with the same window and weight
+//! rule per output sample. Two differences from PIL, both under one grey
+//! level: the vertical pass runs first (it reads whole rows, which the
+//! compiler vectorises, so the costly pass runs on contiguous memory), and
+//! the intermediate stays f32 (PIL rounds it to 8 bits). The final value is
+//! rounded to 8 bits like PIL's output image, then normalised.
+
+/// For every output sample, a window of `taps` consecutive input samples
+/// starting at `start[i]` and its weights (summing to one; zeros pad the
+/// windows that PIL truncates at the image border).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Taps {
+    pub taps: usize,
+    pub start: Vec<usize>,
+    pub weights: Vec<f32>,
+}
+
+impl Taps {
+    /// The windows that map `input` samples onto `output` samples.
+    pub fn new(input: usize, output: usize) -> Self {
+        assert!(input > 0 && output > 0, "resample sizes must be positive");
+        let scale = input as f64 / output as f64;
+        let filterscale = scale.max(1.0);
+        let support = filterscale; // the triangle's support is 1 input pixel, widened when shrinking
+        let windows: Vec<(usize, Vec<f64>)> = (0..output)
+            .map(|i| {
+                let center = (i as f64 + 0.5) * scale;
+                let lo = ((center - support + 0.5).floor().max(0.0)) as usize;
+                let hi = (((center + support + 0.5).floor()) as usize).min(input);
+                let w: Vec<f64> = (lo..hi)
+                    .map(|x| (1.0 - ((x as f64 - center + 0.5) / filterscale).abs()).max(0.0))
+                    .collect();
+                (lo, w)
+            })
+            .collect();
+        let taps = windows.iter().map(|(_, w)| w.len()).max().unwrap_or(1).clamp(1, input);
+        let mut start = Vec::with_capacity(output);
+        let mut weights = vec![0.0f32; output * taps];
+        for (i, (lo, w)) in windows.iter().enumerate() {
+            // Slide the fixed-width window left where it would run past the end.
+            let s = (*lo).min(input - taps);
+            let sum: f64 = w.iter().sum();
+            let norm = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+            for (j, v) in w.iter().enumerate() {
+                weights[i * taps + (lo - s) + j] = (v * norm) as f32;
+            }
+            start.push(s);
+        }
+        Taps { taps, start, weights }
+    }
+
+    fn window(&self, i: usize) -> (usize, &[f32]) {
+        (self.start[i], &self.weights[i * self.taps..(i + 1) * self.taps])
+    }
+}
+
+/// Resample interleaved RGB `src` (`width x height`) to `out_w x out_h` and
+/// write it normalised, channel-major, into the top-left of `dst`
+/// (`3 x side x side`): `dst[c][y][x] = round(v) * mul[c] + add[c]`.
+#[allow(clippy::too_many_arguments)]
+pub fn resize_normalise_into(
+    src: &[u8],
+    width: usize,
+    height: usize,
+    out_w: usize,
+    out_h: usize,
+    side: usize,
+    mul: [f32; 3],
+    add: [f32; 3],
+    dst: &mut [f32],
+) {
+    assert_eq!(src.len(), 3 * width * height, "source is not RGB of its size");
+    assert!(out_w <= side && out_h <= side && dst.len() == 3 * side * side);
+    let rows = Taps::new(height, out_h);
+    let cols = Taps::new(width, out_w);
+    let stride = 3 * width;
+    let plane = side * side;
+    let mut acc = vec![0.0f32; stride];
+    for y in 0..out_h {
+        // vertical: one output row as a weighted sum of whole input rows
+        acc.fill(0.0);
+        let (s, w) = rows.window(y);
+        for (t, &wt) in w.iter().enumerate() {
+            if wt == 0.0 {
+                continue;
+            }
+            accumulate(&mut acc, &src[(s + t) * stride..(s + t + 1) * stride], wt);
+        }
+        // horizontal: each output pixel from its window of that row
+        for x in 0..out_w {
+            let (s, w) = cols.window(x);
+            let px = &acc[3 * s..3 * (s + w.len())];
+            let mut v = [0.0f32; 3];
+            for (wt, p) in w.iter().zip(px.chunks_exact(3)) {
+                v[0] += wt * p[0];
+                v[1] += wt * p[1];
+                v[2] += wt * p[2];
+            }
+            let at = y * side + x;
+            for c in 0..3 {
+                // 8-bit like the trainer's resized image (round half up, clamp)
+                let q = (v[c] + 0.5).floor().clamp(0.0, 255.0);
+                dst[c * plane + at] = q * mul[c] + add[c];
+            }
+        }
+    }
+}
+
+/// `acc += wt * row`, the vertical pass's inner loop (nearly all of the
+/// work). The build targets baseline x86-64 (SSE2), so the AVX2 + FMA form
+/// of the same loop is chosen at run time where the CPU has it: 8 lanes
+/// instead of 4.
+fn accumulate(acc: &mut [f32], row: &[u8], wt: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU supports the features the function is compiled for.
+        unsafe { accumulate_avx2(acc, row, wt) };
+        return;
+    }
+    accumulate_plain(acc, row, wt);
+}
+
+fn accumulate_plain(acc: &mut [f32], row: &[u8], wt: f32) {
+    for (a, &p) in acc.iter_mut().zip(row) {
+        *a += wt * f32::from(p);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn accumulate_avx2(acc: &mut [f32], row: &[u8], wt: f32) {
+    // mul_add is one instruction here (a libm call without FMA)
+    for (a, &p) in acc.iter_mut().zip(row) {
+        *a = wt.mul_add(f32::from(p), *a);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weights_sum_to_one_and_windows_stay_inside() {
+        for (input, output) in [(1280, 128), (960, 96), (474, 192), (100, 100), (10, 37), (3, 1), (1, 5)] {
+            let t = Taps::new(input, output);
+            for i in 0..output {
+                let (s, w) = t.window(i);
+                assert!(s + t.taps <= input, "{input}->{output}: window {i} runs past the end");
+                let sum: f32 = w.iter().sum();
+                assert!((sum - 1.0).abs() < 1e-5, "{input}->{output}: window {i} sums to {sum}");
+            }
+        }
+    }
+
+    #[test]
+    fn same_size_is_the_identity() {
+        let t = Taps::new(7, 7);
+        for i in 0..7 {
+            let (s, w) = t.window(i);
+            for (j, v) in w.iter().enumerate() {
+                let want = if s + j == i { 1.0 } else { 0.0 };
+                assert!((v - want).abs() < 1e-6, "sample {i} tap {j}: {v}");
+            }
+        }
+    }
+
+    #[test]
+    fn halving_averages_pixel_pairs_with_their_neighbours() {
+        // PIL's 2x bilinear shrink: weights 1/8, 3/8, 3/8, 1/8 around each pair
+        let t = Taps::new(8, 4);
+        let (s, w) = t.window(1);
+        let got: Vec<f32> = (0..8).map(|x| if x >= s && x < s + t.taps { w[x - s] } else { 0.0 }).collect();
+        let want = [0.0, 0.125, 0.375, 0.375, 0.125, 0.0, 0.0, 0.0];
+        for (g, e) in got.iter().zip(want) {
+            assert!((g - e).abs() < 1e-6, "{got:?}");
+        }
+    }
+
+    #[test]
+    fn a_ramp_shrinks_to_its_local_means_and_pads_untouched() {
+        // 8x2 image whose red channel is 0, 32, ..., 224 along x: halving
+        // gives the mean of each window, green and blue constant
+        let (w, h) = (8usize, 2usize);
+        let mut src = vec![0u8; 3 * w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let p = 3 * (y * w + x);
+                src[p] = (32 * x) as u8;
+                src[p + 1] = 100;
+                src[p + 2] = 7;
+            }
+        }
+        let side = 5;
+        let mut dst = vec![-9.0f32; 3 * side * side];
+        resize_normalise_into(&src, w, h, 4, 1, side, [1.0; 3], [0.0; 3], &mut dst);
+        // window 1 (centre 3.0): 1/8*32 + 3/8*64 + 3/8*96 + 1/8*128 = 80
+        assert_eq!(dst[1], 80.0);
+        assert_eq!(dst[side * side + 2], 100.0);
+        assert_eq!(dst[2 * side * side + 3], 7.0);
+        // outside the 4x1 image nothing was written
+        assert_eq!(dst[4], -9.0);
+        assert_eq!(dst[side], -9.0);
+    }
+}
