@@ -5,7 +5,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::transport::server::TcpIncoming;
 use tonic::transport::Server;
 use tonic_health::ServingStatus;
 
@@ -91,7 +91,10 @@ pub async fn serve(
         .add_service(reflection_alpha)
         .add_service(floorplans)
         .add_service(localization)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listeners.grpc), async {
+        // TCP_NODELAY: a reply is written as headers, message and trailers;
+        // with Nagle on, the last small write waits for the client's delayed
+        // ACK, which put a 40 ms step into the latency tail.
+        .serve_with_incoming_shutdown(TcpIncoming::from(listeners.grpc).with_nodelay(Some(true)), async {
             let _ = stop_rx.await;
         });
     let mut grpc = tokio::spawn(grpc);
