@@ -71,7 +71,7 @@ fn put(d: &Demo, world: Option<pb::WorldTransform>) -> pb::PutFloorplanRequest {
 }
 
 fn pose(r: &pb::LocalizeResponse) -> pb::Pose {
-    r.pose.clone().unwrap()
+    r.pose.unwrap()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -101,7 +101,7 @@ fn stages_match_pytorch_and_poses_decode_as_expected() {
     assert_eq!(frames.len(), n);
     let mut all_tokens: Vec<Tokens> = Vec::new();
     let mut worst = [0f32; 4];
-    for i in 0..n {
+    for (i, expected) in frames.iter().enumerate() {
         let frame = Preprocessed { size: spec.image_size, data: chunk(&images, i, n), geometry: Geometry::new(320, 240, spec.image_size) };
         let tokens = engine.encode_images(&[&frame]).unwrap().remove(0);
         worst[0] = worst[0].max(max_abs_diff(&tokens.data, &chunk(&want_tokens, i, n)));
@@ -110,7 +110,7 @@ fn stages_match_pytorch_and_poses_decode_as_expected() {
         worst[2] = worst[2].max(max_abs_diff(&out.orientation, &chunk(&want_orient, i, n)));
         worst[3] = worst[3].max(max_abs_diff(&[out.kappa_raw], &chunk(&want_kappa, i, n)));
         let e = postprocess(&out, &spec, &plan_geometry, ppm, &POST, &Options::default());
-        close_pose((e.x_px, e.y_px, e.yaw_deg), &frames[i]["expected"], &format!("frame {i}"));
+        close_pose((e.x_px, e.y_px, e.yaw_deg), &expected["expected"], &format!("frame {i}"));
         all_tokens.push(tokens);
     }
     eprintln!("image_tokens / heatmap / orientation / kappa max abs diff {worst:?}");

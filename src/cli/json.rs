@@ -37,8 +37,8 @@ pub fn timings(t: &pb::Timings) -> Value {
 }
 
 pub fn localization(r: &pb::LocalizeResponse) -> Value {
-    let p = r.pose.clone().unwrap_or_default();
-    let c = r.confidence.clone().unwrap_or_default();
+    let p = r.pose.unwrap_or_default();
+    let c = r.confidence.unwrap_or_default();
     json!({
         "pose": {"x_px": p.x_px, "y_px": p.y_px, "x_m": p.x_m, "y_m": p.y_m, "yaw_deg": p.yaw_deg},
         "world_pose": r.world_pose.as_ref().map(|w| json!({"x_m": w.x_m, "y_m": w.y_m, "yaw_deg": w.yaw_deg})),

@@ -162,7 +162,9 @@ impl Manifest {
         if !p.keep_aspect {
             return Err(bad("preprocess.keep_aspect must be true".into()));
         }
-        if !(p.scale > 0.0) || p.std.iter().any(|s| !(*s > 0.0)) {
+        // written so that NaN fails too
+        let positive = |v: f32| v > 0.0;
+        if !positive(p.scale) || !p.std.iter().all(|s| positive(*s)) {
             return Err(bad("preprocess.scale and preprocess.std must be > 0".into()));
         }
         for (what, s) in [("floorplan", &self.floorplan), ("image", &self.image)] {

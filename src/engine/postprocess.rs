@@ -3,6 +3,9 @@
 //! greedy suppression (ambiguity and top-k), yaw and its spread, and an
 //! optional downsampled, quantized picture of the distribution.
 
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
 use super::preprocess::Geometry;
 use super::{vonmises, FusionOutput, ModelSpec};
 
@@ -145,58 +148,136 @@ pub fn yaw_degrees(cos: f64, sin: f64) -> f64 {
 fn softmax_valid(logits: &[f32], grid: &Grid) -> Vec<f32> {
     let mut probs = vec![0.0f32; logits.len()];
     let rows = || (0..grid.valid_rows).map(|r| r * grid.size..r * grid.size + grid.valid_cols);
-    let max = rows()
-        .flat_map(|r| logits[r].iter().copied())
-        .filter(|v| !v.is_nan())
-        .fold(f32::NEG_INFINITY, f32::max);
+    // NaN logits (a broken model) never win a comparison: they get 0 below
+    let max = rows().map(|r| lane_max(&logits[r])).fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0f64;
     for r in rows() {
-        for (p, l) in probs[r.clone()].iter_mut().zip(&logits[r]) {
-            // exp below e^-80 is 0 at f32 precision against the peak's 1;
-            // skipping it also avoids libm's slow subnormal/underflow path,
-            // which made a broad heatmap cost milliseconds here.
+        let out = &mut probs[r.clone()];
+        for (p, l) in out.iter_mut().zip(&logits[r]) {
+            // exp below e^-80 is 0 at f32 precision against the peak's 1
             let d = l - max;
-            *p = if d > -80.0 { d.exp() } else { 0.0 };
-            sum += f64::from(*p);
+            let e = exp_neg(d.max(-80.0));
+            *p = if d > -80.0 { e } else { 0.0 };
         }
+        sum += f64::from(lane_sum(out));
     }
     let inv = if sum > 0.0 && sum.is_finite() { (1.0 / sum) as f32 } else { 0.0 };
     probs.iter_mut().for_each(|p| *p *= inv);
     probs
 }
 
+/// Largest non-NaN value; eight independent lanes so that it vectorises
+/// (a single running maximum is a dependency chain the compiler keeps scalar).
+fn lane_max(v: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    let chunks = v.chunks_exact(8);
+    let tail = chunks.remainder();
+    for ch in chunks {
+        for (m, &x) in lanes.iter_mut().zip(ch) {
+            *m = if x > *m { x } else { *m };
+        }
+    }
+    tail.iter().chain(&lanes).fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m })
+}
+
+/// Sum in eight lanes (vectorises; f32 addition order is otherwise fixed).
+fn lane_sum(v: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let chunks = v.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for ch in chunks {
+        for (s, &x) in lanes.iter_mut().zip(ch) {
+            *s += x;
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
+/// e^x for x in [-80, 0] (relative error ~1e-7): range reduction to
+/// 2^k e^r with |r| <= ln 2 / 2 and a degree-6 polynomial. Branch-free, so
+/// the softmax loop vectorises; libm's expf was half of postprocessing.
+#[inline(always)]
+fn exp_neg(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // round to nearest without libm: adding 1.5 * 2^23 pushes the fraction out
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.max(-87.0);
+    let k = (x * LOG2_E + ROUND) - ROUND;
+    let r = x - k * LN2_HI - k * LN2_LO;
+    let mut p = 1.987_569_2e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let e = p * r * r + r + 1.0;
+    e * f32::from_bits(((k as i32 + 127) as u32) << 23)
+}
+
+/// Cells at least as likely as each of their (in-grid) 8 neighbours, by a
+/// separable 3x3 max filter: the three-way maximum along each row, then
+/// across three consecutive rows (probabilities are finite, so plain
+/// comparisons do).
+fn local_maxima(probs: &[f32], grid: &Grid) -> Vec<usize> {
+    let (rows, cols, n) = (grid.valid_rows, grid.valid_cols, grid.size);
+    let max2 = |a: f32, b: f32| if a > b { a } else { b };
+    let along = |r: usize, out: &mut [f32]| {
+        let row = &probs[r * n..r * n + cols];
+        out[0] = max2(row[0], row[1.min(cols - 1)]);
+        for c in 1..cols.saturating_sub(1) {
+            out[c] = max2(max2(row[c - 1], row[c]), row[c + 1]);
+        }
+        if cols > 1 {
+            out[cols - 1] = max2(row[cols - 2], row[cols - 1]);
+        }
+    };
+    // rolling window of the row maxima of rows r-1, r, r+1
+    let mut win = [vec![0.0f32; cols], vec![0.0f32; cols], vec![0.0f32; cols]];
+    // row -1 does not exist: repeating row 0 leaves the maximum unchanged
+    along(0, &mut win[1]);
+    win[0] = win[1].clone();
+    let mut maxima = Vec::new();
+    for r in 0..rows {
+        if r + 1 < rows {
+            along(r + 1, &mut win[2]);
+        } else {
+            // likewise for the row below the last
+            win[2] = win[1].clone();
+        }
+        let row = &probs[r * n..r * n + cols];
+        for c in 0..cols {
+            if row[c] >= max2(max2(win[0][c], win[1][c]), win[2][c]) {
+                maxima.push(r * n + c);
+            }
+        }
+        win.rotate_left(1);
+    }
+    maxima
+}
+
 /// Greedy suppression over local maxima: take the most likely unclaimed
 /// local maximum, claim every unclaimed cell within `radius` cells of it;
 /// its mass is what it claimed. Only local maxima compete, so the flank of
-/// one broad peak is never mistaken for a second one.
+/// one broad peak is never mistaken for a second one. Ties go to the lower
+/// index (row-major order).
 fn distinct_peaks(probs: &[f32], grid: &Grid, radius: f64, count: usize) -> Vec<(usize, f64)> {
     let (rows, cols, n) = (grid.valid_rows as isize, grid.valid_cols as isize, grid.size);
     let mut claimed = vec![true; probs.len()];
-    let mut is_max = vec![false; probs.len()];
-    for r in 0..rows {
-        for c in 0..cols {
-            let i = r as usize * n + c as usize;
-            claimed[i] = false;
-            is_max[i] = (-1..=1).all(|dr| {
-                (-1..=1).all(|dc| {
-                    let (rr, cc) = (r + dr, c + dc);
-                    rr < 0 || cc < 0 || rr >= rows || cc >= cols || probs[rr as usize * n + cc as usize] <= probs[i]
-                })
-            });
-        }
+    for r in 0..grid.valid_rows {
+        claimed[r * n..r * n + grid.valid_cols].fill(false);
     }
+    // probabilities are finite and >= 0, so their bit patterns order like them
+    let mut order: BinaryHeap<(u32, Reverse<usize>)> =
+        local_maxima(probs, grid).into_iter().map(|i| (probs[i].to_bits(), Reverse(i))).collect();
     let reach = radius.ceil() as isize;
     let mut peaks = Vec::with_capacity(count);
     while peaks.len() < count {
-        let best = probs
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| is_max[*i] && !claimed[*i])
-            .fold(None, |best: Option<(usize, f32)>, (i, &p)| match best {
-                Some((_, b)) if b >= p => best,
-                _ => Some((i, p)),
-            });
-        let Some((peak, _)) = best else { break };
+        let Some((_, Reverse(peak))) = order.pop() else { break };
+        if claimed[peak] {
+            continue;
+        }
         let (pr, pc) = ((peak / n) as isize, (peak % n) as isize);
         let mut mass = 0.0f64;
         for r in (pr - reach).max(0)..=(pr + reach).min(rows - 1) {
@@ -217,14 +298,15 @@ fn distinct_peaks(probs: &[f32], grid: &Grid, radius: f64, count: usize) -> Vec<
 /// Smallest radius (in cells) around `peak` holding `fraction` of the mass,
 /// interpolated within quarter-cell distance bins; at least half a cell.
 fn radius_cells(probs: &[f32], grid: &Grid, peak: usize, fraction: f64) -> f64 {
-    const BINS_PER_CELL: f64 = 4.0;
-    let (pr, pc) = ((peak / grid.size) as f64, (peak % grid.size) as f64);
+    const BINS_PER_CELL: f32 = 4.0;
+    let (pr, pc) = ((peak / grid.size) as f32, (peak % grid.size) as f32);
     let max_d = ((grid.valid_rows.pow(2) + grid.valid_cols.pow(2)) as f64).sqrt();
-    let mut bins = vec![0.0f64; (max_d * BINS_PER_CELL) as usize + 2];
+    let mut bins = vec![0.0f64; (max_d * f64::from(BINS_PER_CELL)) as usize + 2];
     for r in 0..grid.valid_rows {
-        for c in 0..grid.valid_cols {
-            let d = ((r as f64 - pr).powi(2) + (c as f64 - pc).powi(2)).sqrt();
-            bins[(d * BINS_PER_CELL) as usize] += f64::from(probs[r * grid.size + c]);
+        let dr2 = (r as f32 - pr).powi(2);
+        for (c, &p) in probs[r * grid.size..r * grid.size + grid.valid_cols].iter().enumerate() {
+            let d = (dr2 + (c as f32 - pc).powi(2)).sqrt();
+            bins[(d * BINS_PER_CELL) as usize] += f64::from(p);
         }
     }
     let total: f64 = bins.iter().sum();
@@ -233,7 +315,7 @@ fn radius_cells(probs: &[f32], grid: &Grid, peak: usize, fraction: f64) -> f64 {
     for (i, m) in bins.iter().enumerate() {
         if acc + m >= target && *m > 0.0 {
             let within = (target - acc) / m;
-            return ((i as f64 + within) / BINS_PER_CELL).max(0.5);
+            return ((i as f64 + within) / f64::from(BINS_PER_CELL)).max(0.5);
         }
         acc += m;
     }

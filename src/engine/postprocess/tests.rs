@@ -113,3 +113,34 @@ fn yaw_follows_the_convention() {
     assert_eq!(yaw_degrees(-1.0, -0.0), 180.0);
     assert!((yaw_degrees(0.0, -1.0) + 90.0).abs() < 1e-12);
 }
+
+#[test]
+fn fast_exp_matches_libm() {
+    let mut worst = 0.0f32;
+    for i in 0..=80_000 {
+        let x = -(i as f32) * 1e-3;
+        let (got, want) = (exp_neg(x), x.exp());
+        worst = worst.max(((got - want) / want).abs());
+    }
+    assert!(worst < 5e-7, "relative error {worst}");
+    assert_eq!(exp_neg(0.0), 1.0);
+}
+
+#[test]
+fn local_maxima_are_the_cells_no_neighbour_beats() {
+    // pseudo-random values with ties, on a grid whose last rows/cols are padding
+    let n = 12;
+    let g = Grid { size: n, cell_px: 1.0, cell_center: 0.5, scale: 1.0, valid_cols: 10, valid_rows: 9 };
+    let probs: Vec<f32> = (0..n * n).map(|i| ((i * 7919 + 13) % 17) as f32).collect();
+    let brute: Vec<usize> = (0..g.valid_rows * g.valid_cols)
+        .map(|k| (k / g.valid_cols, k % g.valid_cols))
+        .filter(|&(r, c)| {
+            let rs = r.saturating_sub(1)..=(r + 1).min(g.valid_rows - 1);
+            rs.flat_map(|rr| (c.saturating_sub(1)..=(c + 1).min(g.valid_cols - 1)).map(move |cc| (rr, cc)))
+                .all(|(rr, cc)| probs[rr * n + cc] <= probs[r * n + c])
+        })
+        .map(|(r, c)| r * n + c)
+        .collect();
+    assert!(!brute.is_empty());
+    assert_eq!(local_maxima(&probs, &g), brute);
+}
