@@ -44,12 +44,15 @@ pub struct Config {
     pub workers: Option<usize>,
 
     /// Threads of one pool that runs the model's larger matrix products,
-    /// shared by all workers; 1 runs them on the worker's own thread.
-    /// Default: the number of cores, so a lone frame uses the whole machine.
-    /// Measured on 2 cores (docs/performance.md): 2 gave p50 12.6 ms at
-    /// concurrency 1 and 93 frames/s at 4; 1 gave 16.3 ms and 124 frames/s.
-    #[arg(long, env = "FLOORLOC_INTRA_OP_THREADS")]
-    pub intra_op_threads: Option<usize>,
+    /// shared by all workers; 1 (the default) runs them on the worker's own
+    /// thread. More makes a lone stream faster and the server slower under
+    /// load: every worker's frame then competes for the same cores.
+    /// Measured on 2 cores with 2 workers (docs/performance.md): 1 gave p50
+    /// 10.8 ms at concurrency 1 and 213 frames/s at 4; 2 gave 8.2 ms and
+    /// 148 frames/s, and accepted frames' p99 at 10x overload went from
+    /// 2.1x to 2.9x the unloaded p99.
+    #[arg(long, env = "FLOORLOC_INTRA_OP_THREADS", default_value_t = 1)]
+    pub intra_op_threads: usize,
 
     /// Frames that may wait for a worker beyond those running. Past it,
     /// requests are refused at once with RESOURCE_EXHAUSTED: a longer queue
@@ -58,6 +61,13 @@ pub struct Config {
     /// unloaded p99, a queue of 2 kept it at 2.3x with the same throughput.
     #[arg(long, env = "FLOORLOC_QUEUE_CAPACITY", default_value_t = 2)]
     pub queue_capacity: usize,
+
+    /// Nice value added to the inference threads (Linux, 0..=19). They can
+    /// fill every core; a lower priority lets the threads that answer
+    /// refusals, health checks and metrics scrapes run at once instead of
+    /// waiting for a time slice. 0 leaves them at the server's priority.
+    #[arg(long, env = "FLOORLOC_WORKER_NICENESS", default_value_t = 5)]
+    pub worker_niceness: i32,
 
     /// Most queued frames one worker runs together (1 = no batching).
     #[arg(long, env = "FLOORLOC_MAX_BATCH", default_value_t = 1)]
@@ -169,11 +179,14 @@ impl Config {
 
     pub fn validate(&self) -> Result<(), ConfigError> {
         let fail = |m: &str| Err(ConfigError(m.to_string()));
-        if self.intra_op_threads == Some(0) {
+        if self.intra_op_threads == 0 {
             return fail("--intra-op-threads must be at least 1");
         }
         if self.workers == Some(0) {
             return fail("--workers must be at least 1");
+        }
+        if !(0..=19).contains(&self.worker_niceness) {
+            return fail("--worker-niceness must be 0..=19 (a lower priority only)");
         }
         if !(1..=256).contains(&self.max_batch) {
             return fail("--max-batch must be 1..=256");
@@ -199,9 +212,6 @@ impl Config {
         Ok(())
     }
 
-    pub fn intra_op_threads(&self) -> usize {
-        self.intra_op_threads.unwrap_or_else(cores)
-    }
 
     pub fn workers(&self) -> usize {
         self.workers.unwrap_or_else(cores)
@@ -246,6 +256,8 @@ mod tests {
         assert_eq!(c.listen.to_string(), "127.0.0.1:50051");
         assert_eq!(c.metrics_listen.to_string(), "127.0.0.1:9464");
         assert_eq!(c.queue_capacity, 2);
+        assert_eq!(c.intra_op_threads, 1);
+        assert_eq!(c.worker_niceness, 5);
         assert!(c.preload_tokens);
         assert_eq!(c.frame_limits().max_bytes, 8 * MIB);
     }
@@ -257,9 +269,14 @@ mod tests {
         c.workers = Some(0);
         assert!(c.validate().unwrap_err().to_string().contains("--workers"));
         c.workers = None;
-        c.intra_op_threads = Some(0);
+        c.intra_op_threads = 0;
         assert!(c.validate().unwrap_err().to_string().contains("--intra-op-threads"));
-        c.intra_op_threads = None;
+        c.intra_op_threads = 1;
+        c.worker_niceness = -1;
+        assert!(c.validate().unwrap_err().to_string().contains("--worker-niceness"));
+        c.worker_niceness = 20;
+        assert!(c.validate().unwrap_err().to_string().contains("--worker-niceness"));
+        c.worker_niceness = 5;
         c.ambiguity_ratio = 0.0;
         assert!(c.validate().unwrap_err().to_string().contains("--ambiguity-ratio"));
     }

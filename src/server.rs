@@ -177,7 +177,7 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     let metrics_listener = bind(config.metrics_listen).await?;
     let model = config.model.clone();
     let started = std::time::Instant::now();
-    let threads = config.intra_op_threads();
+    let threads = config.intra_op_threads;
     let engine = tokio::task::spawn_blocking(move || TractEngine::load(&model).map(|e| e.with_intra_op_threads(threads)))
         .await
         .map_err(|e| ServeError::Io(std::io::Error::other(e)))??;
@@ -190,7 +190,7 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
         grpc = %grpc.local_addr()?,
         metrics = %metrics_listener.local_addr()?,
         workers = config.workers(),
-        intra_op_threads = config.intra_op_threads(),
+        intra_op_threads = config.intra_op_threads,
         floorplans = app.registry.len(),
         "floorloc listening"
     );

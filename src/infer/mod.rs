@@ -27,6 +27,8 @@ pub struct PoolConfig {
     pub queue_capacity: usize,
     /// Most frames one worker runs through a stage together (1 = no batching).
     pub max_batch: usize,
+    /// Nice value added to each inference thread (Linux; 0 = unchanged).
+    pub worker_niceness: i32,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -115,6 +117,7 @@ impl Pool {
     pub fn start(engine: SharedEngine, config: PoolConfig, metrics: Arc<Metrics>) -> Self {
         let workers = config.workers.max(1);
         let capacity = workers + config.queue_capacity;
+        let niceness = config.worker_niceness;
         let (tx, rx) = crossbeam_channel::bounded(capacity);
         let handles = (0..workers)
             .map(|i| {
@@ -126,7 +129,10 @@ impl Pool {
                 };
                 std::thread::Builder::new()
                     .name(format!("floorloc-infer-{i}"))
-                    .spawn(move || ctx.run())
+                    .spawn(move || {
+                        lower_priority(niceness);
+                        ctx.run()
+                    })
                     .expect("spawning an inference thread at start-up")
             })
             .collect();
@@ -200,4 +206,26 @@ impl Drop for Pool {
     fn drop(&mut self) {
         self.shutdown();
     }
+}
+
+/// Lowers the calling thread's scheduling priority by `niceness` (Linux
+/// keeps a nice value per thread). Inference threads can keep every core
+/// busy; the async runtime's threads, which answer refusals, health checks
+/// and metrics scrapes, must not queue behind them for a time slice: at 10x
+/// overload with all cores computing, a refusal's p99 was 6.2 ms at equal
+/// priority (docs/performance.md).
+fn lower_priority(niceness: i32) {
+    #[cfg(target_os = "linux")]
+    if niceness != 0 {
+        // SAFETY: plain syscalls on the calling thread, no memory handed over.
+        let rc = unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::setpriority(libc::PRIO_PROCESS, tid, niceness)
+        };
+        if rc != 0 {
+            tracing::warn!(niceness, error = %std::io::Error::last_os_error(), "could not lower the inference thread's priority");
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = niceness;
 }

@@ -114,7 +114,12 @@ impl App {
         metrics.floorplans.set(registry.len() as i64);
         let pool = Pool::start(
             engine,
-            PoolConfig { workers: config.workers(), queue_capacity: config.queue_capacity, max_batch: config.max_batch },
+            PoolConfig {
+                workers: config.workers(),
+                queue_capacity: config.queue_capacity,
+                max_batch: config.max_batch,
+                worker_niceness: config.worker_niceness,
+            },
             metrics.clone(),
         );
         let (shutdown, _) = Shutdown::new();
