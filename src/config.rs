@@ -62,8 +62,8 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_QUEUE_CAPACITY", default_value_t = 2)]
     pub queue_capacity: usize,
 
-    /// Nice value added to the inference threads (Linux, 0..=19). They can
-    /// fill every core; a lower priority lets the threads that answer
+    /// Nice steps added to the inference threads and the intra-op pool's
+    /// (Linux, 0..=19; capped at nice 19). They can fill every core; a lower priority lets the threads that answer
     /// refusals, health checks and metrics scrapes run at once instead of
     /// waiting for a time slice. 0 leaves them at the server's priority.
     #[arg(long, env = "FLOORLOC_WORKER_NICENESS", default_value_t = 5)]
@@ -211,7 +211,6 @@ impl Config {
         }
         Ok(())
     }
-
 
     pub fn workers(&self) -> usize {
         self.workers.unwrap_or_else(cores)

@@ -193,7 +193,7 @@ fn lane_sum(v: &[f32]) -> f32 {
     lanes.iter().sum::<f32>() + tail
 }
 
-/// e^x for x in [-80, 0] (relative error ~1e-7): range reduction to
+/// e^x for x in [-80, 0] (clamped to [-87, 0]; relative error ~1e-7): range reduction to
 /// 2^k e^r with |r| <= ln 2 / 2 and a degree-6 polynomial. Branch-free, so
 /// the softmax loop vectorises; libm's expf was half of postprocessing.
 #[inline(always)]
@@ -203,7 +203,7 @@ fn exp_neg(x: f32) -> f32 {
     const LN2_LO: f32 = -2.121_944_4e-4;
     // round to nearest without libm: adding 1.5 * 2^23 pushes the fraction out
     const ROUND: f32 = 12_582_912.0;
-    let x = x.max(-87.0);
+    let x = x.clamp(-87.0, 0.0);
     let k = (x * LOG2_E + ROUND) - ROUND;
     let r = x - k * LN2_HI - k * LN2_LO;
     let mut p = 1.987_569_2e-4_f32;

@@ -5,11 +5,13 @@
 //! The filter is the one the trainer's preprocessing uses (PIL's BILINEAR:
 //! a triangle whose support widens with the shrink factor, so shrinking
 //! averages instead of aliasing), separable, with the same window and weight
-//! rule per output sample. Two differences from PIL, both under one grey
-//! level: the vertical pass runs first (it reads whole rows, which the
+//! rule per output sample. Two differences from PIL, together at most one
+//! grey level: the vertical pass runs first (it reads whole rows, which the
 //! compiler vectorises, so the costly pass runs on contiguous memory), and
 //! the intermediate stays f32 (PIL rounds it to 8 bits). The final value is
-//! rounded to 8 bits like PIL's output image, then normalised.
+//! rounded to 8 bits like PIL's output image, then normalised. (With AVX2 +
+//! FMA the products are fused, so a value that lands exactly on a .5 can
+//! round to the neighbouring grey level on a CPU without them.)
 
 /// For every output sample, a window of `taps` consecutive input samples
 /// starting at `start[i]` and its weights (summing to one; zeros pad the
@@ -81,6 +83,7 @@ pub fn resize_normalise_into(
     let cols = Taps::new(width, out_w);
     let stride = 3 * width;
     let plane = side * side;
+    let accumulate = accumulator();
     let mut acc = vec![0.0f32; stride];
     for y in 0..out_h {
         // vertical: one output row as a weighted sum of whole input rows
@@ -116,14 +119,15 @@ pub fn resize_normalise_into(
 /// work). The build targets baseline x86-64 (SSE2), so the AVX2 + FMA form
 /// of the same loop is chosen at run time where the CPU has it: 8 lanes
 /// instead of 4.
-fn accumulate(acc: &mut [f32], row: &[u8], wt: f32) {
+fn accumulator() -> fn(&mut [f32], &[u8], f32) {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports the features the function is compiled for.
-        unsafe { accumulate_avx2(acc, row, wt) };
-        return;
+        return |acc, row, wt| {
+            // SAFETY: chosen only where the CPU has AVX2 and FMA (checked above).
+            unsafe { accumulate_avx2(acc, row, wt) }
+        };
     }
-    accumulate_plain(acc, row, wt);
+    accumulate_plain
 }
 
 fn accumulate_plain(acc: &mut [f32], row: &[u8], wt: f32) {

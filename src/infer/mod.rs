@@ -27,7 +27,7 @@ pub struct PoolConfig {
     pub queue_capacity: usize,
     /// Most frames one worker runs through a stage together (1 = no batching).
     pub max_batch: usize,
-    /// Nice value added to each inference thread (Linux; 0 = unchanged).
+    /// Nice steps added to each inference thread (Linux; 0 = unchanged).
     pub worker_niceness: i32,
 }
 
@@ -208,19 +208,27 @@ impl Drop for Pool {
     }
 }
 
-/// Lowers the calling thread's scheduling priority by `niceness` (Linux
-/// keeps a nice value per thread). Inference threads can keep every core
-/// busy; the async runtime's threads, which answer refusals, health checks
-/// and metrics scrapes, must not queue behind them for a time slice: at 10x
-/// overload with all cores computing, a refusal's p99 was 6.2 ms at equal
-/// priority (docs/performance.md).
-fn lower_priority(niceness: i32) {
+/// Lowers the calling thread's scheduling priority by `niceness` steps
+/// (Linux keeps a nice value per thread, and threads it starts inherit it).
+/// Inference threads can keep every core busy; the async runtime's threads,
+/// which answer refusals, health checks and metrics scrapes, must not queue
+/// behind them for a time slice: at 10x overload with all cores computing, a
+/// refusal's p99 was 6.2-6.8 ms at equal priority, 5.8 ms at +5
+/// (docs/performance.md).
+pub(crate) fn lower_priority(niceness: i32) {
     #[cfg(target_os = "linux")]
     if niceness != 0 {
-        // SAFETY: plain syscalls on the calling thread, no memory handed over.
+        // SAFETY: plain syscalls on the calling thread, no memory handed over;
+        // errno is cleared first because -1 is a valid priority.
         let rc = unsafe {
             let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-            libc::setpriority(libc::PRIO_PROCESS, tid, niceness)
+            *libc::__errno_location() = 0;
+            let current = libc::getpriority(libc::PRIO_PROCESS, tid);
+            if current == -1 && *libc::__errno_location() != 0 {
+                -1
+            } else {
+                libc::setpriority(libc::PRIO_PROCESS, tid, (current + niceness).min(19))
+            }
         };
         if rc != 0 {
             tracing::warn!(niceness, error = %std::io::Error::last_os_error(), "could not lower the inference thread's priority");
@@ -228,4 +236,32 @@ fn lower_priority(niceness: i32) {
     }
     #[cfg(not(target_os = "linux"))]
     let _ = niceness;
+}
+
+#[cfg(all(test, target_os = "linux"))]
+mod tests {
+    use super::lower_priority;
+
+    fn own_niceness() -> i32 {
+        // SAFETY: plain syscalls on the calling thread.
+        unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::getpriority(libc::PRIO_PROCESS, tid)
+        }
+    }
+
+    #[test]
+    fn lowers_only_the_calling_thread_and_by_steps() {
+        let base = own_niceness();
+        let lowered = std::thread::spawn(move || {
+            lower_priority(3);
+            let once = own_niceness();
+            lower_priority(2);
+            (once, own_niceness())
+        })
+        .join()
+        .unwrap();
+        assert_eq!(lowered, ((base + 3).min(19), (base + 5).min(19)));
+        assert_eq!(own_niceness(), base, "the test thread kept its priority");
+    }
 }
