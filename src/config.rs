@@ -63,9 +63,10 @@ pub struct Config {
     pub queue_capacity: usize,
 
     /// Nice steps added to the inference threads and the intra-op pool's
-    /// (Linux, 0..=19; capped at nice 19). They can fill every core; a lower priority lets the threads that answer
-    /// refusals, health checks and metrics scrapes run at once instead of
-    /// waiting for a time slice. 0 leaves them at the server's priority.
+    /// (Linux, 0..=19; capped at nice 19). They can fill every core; a
+    /// lower priority lets the threads that answer refusals, health checks
+    /// and metrics scrapes run at once instead of waiting for a time slice.
+    /// 0 leaves them at the server's priority.
     #[arg(long, env = "FLOORLOC_WORKER_NICENESS", default_value_t = 5)]
     pub worker_niceness: i32,
 

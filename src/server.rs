@@ -176,22 +176,17 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     let grpc = bind(config.listen).await?;
     let metrics_listener = bind(config.metrics_listen).await?;
     let model = config.model.clone();
-    let model_path = config.model.clone();
     let started = std::time::Instant::now();
     let (threads, niceness) = (config.intra_op_threads, config.worker_niceness);
-    let engine = tokio::task::spawn_blocking(move || {
-        // The intra-op pool's threads start here and inherit this thread's
-        // priority: build it on a thread lowered like the inference threads
-        // (not on the blocking pool's, which keeps serving decode work).
-        std::thread::spawn(move || {
-            crate::infer::lower_priority(niceness);
-            TractEngine::load(&model).map(|e| e.with_intra_op_threads(threads))
-        })
-        .join()
-        .map_err(|_| crate::engine::EngineError::Bundle { path: model_path, reason: "model loading panicked".into() })?
-    })
-    .await
-    .map_err(|e| ServeError::Io(std::io::Error::other(e)))??;
+    // Loaded on a thread of its own, lowered like the inference threads: the
+    // intra-op pool's threads start here and inherit its priority (the
+    // blocking pool's threads go on serving decode work at full priority).
+    let (loaded_tx, loaded) = tokio::sync::oneshot::channel();
+    std::thread::Builder::new().name("floorloc-load".into()).spawn(move || {
+        crate::infer::lower_priority(niceness);
+        let _ = loaded_tx.send(TractEngine::load(&model).map(|e| e.with_intra_op_threads(threads)));
+    })?;
+    let engine = loaded.await.map_err(|_| ServeError::Io(std::io::Error::other("the model-loading thread panicked")))??;
     tracing::info!(model = %crate::engine::Engine::spec(&engine).id, load_secs = started.elapsed().as_secs_f64(), "model loaded");
     let app = App::new(&config, Arc::new(engine), Arc::new(Metrics::new()))?;
     if config.demo {

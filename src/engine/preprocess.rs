@@ -44,18 +44,8 @@ pub fn preprocess(rgb: &RgbImage, size: usize, norm: &Normalize) -> Preprocessed
     let mul: [f32; 3] = std::array::from_fn(|c| 1.0 / (norm.scale * norm.std[c]));
     let add: [f32; 3] = std::array::from_fn(|c| -norm.mean[c] / norm.std[c]);
     let mut data = vec![norm.pad_value; 3 * size * size];
-    if (rw, rh) == (w, h) {
-        let plane = size * size;
-        for (y, row) in rgb.as_raw().chunks_exact(3 * w).enumerate() {
-            for (x, px) in row.chunks_exact(3).enumerate() {
-                for c in 0..3 {
-                    data[c * plane + y * size + x] = f32::from(px[c]) * mul[c] + add[c];
-                }
-            }
-        }
-    } else {
-        resample::resize_normalise_into(rgb.as_raw(), w, h, rw, rh, size, mul, add, &mut data);
-    }
+    // at equal sizes the windows are the identity, so this copies and normalises
+    resample::resize_normalise_into(rgb.as_raw(), w, h, rw, rh, size, mul, add, &mut data);
     Preprocessed { size, data, geometry }
 }
 
