@@ -9,9 +9,10 @@ bash scripts/setup-python.sh
 cd trainer
 PY=../.venv/bin/python
 STEPS="${STEPS:-3200}"
-$PY -m floorloc_trainer.train --config tiny --out "${RUN:-runs/tiny}" --steps "$STEPS" --warmup 100 --val-every 200 --ckpt-every 100 --seed 0
-$PY -m floorloc_trainer.evaluate --config tiny --checkpoint runs/tiny/last.pt --out runs/tiny/eval.json
+RUN="${RUN:-runs/tiny}"
+$PY -m floorloc_trainer.train --config tiny --out "$RUN" --steps "$STEPS" --warmup 100 --val-every 200 --ckpt-every 100 --seed 0
+$PY -m floorloc_trainer.evaluate --config tiny --checkpoint "$RUN/last.pt" --out "$RUN/eval.json"
 rm -rf ../models/sloft-tiny
-$PY -m floorloc_trainer.export --config tiny --checkpoint runs/tiny/last.pt --evaluation runs/tiny/eval.json \
-  --fixtures --version "${VERSION:-0.2.0}" --out ../models/sloft-tiny
+$PY -m floorloc_trainer.export --config tiny --checkpoint "$RUN/last.pt" --evaluation "$RUN/eval.json" \
+  --fixtures --version "${VERSION:-0.3.0}" --out ../models/sloft-tiny
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo

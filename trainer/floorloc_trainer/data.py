@@ -201,16 +201,39 @@ def warp_plans(plans: torch.Tensor, thetas: list, mode: str = "bilinear") -> tor
     return out
 
 
+def rotate_directions(maps: torch.Tensor, thetas: list) -> torch.Tensor:
+    """[P, 2k, g, g] per-direction maps (k directions around the circle,
+    twice: depth, then window) of plans warped by plan_affine thetas: the
+    direction phi of a warped plan is phi - rotation in the original, so the
+    channels are shifted (linearly between neighbours) by the rotation."""
+    out = maps.clone()
+    k = maps.shape[1] // 2
+    for i, th in enumerate(thetas):
+        if th is None:
+            continue
+        s = math.atan2(th[1, 0], th[0, 0]) / (2 * math.pi / k)  # rotation in bins
+        m = math.ceil(s)
+        f = m - s
+        for part in (slice(0, k), slice(k, 2 * k)):
+            x = maps[i, part]
+            out[i, part] = (1 - f) * torch.roll(x, m, dims=0) + f * torch.roll(x, m - 1, dims=0)
+    return out
+
+
 class Batcher:
     """Draws single-frame and sequence batches from a pool."""
 
     def __init__(self, pool: list[FloorSample], cfg: ModelConfig, seed: int, augment: bool = True,
-                 rooms: np.ndarray | None = None):
+                 rooms: np.ndarray | None = None, geometry: dict | None = None):
         """rooms: the pool's room maps (build_room_maps), for the auxiliary
-        room-type targets; None leaves them out of the batches."""
+        room-type targets; geometry: the pool's ray-cast targets
+        (geometry.build_targets; needs rooms), for the geometric match's
+        depth heads. None leaves either out of the batches."""
         if rooms is not None and cfg.room_classes != OUTSIDE + 1:
             raise ValueError(f"room maps have {OUTSIDE + 1} classes, the model {cfg.room_classes}")
-        self.pool, self.cfg, self.augment, self.rooms = pool, cfg, augment, rooms
+        if geometry is not None and rooms is None:
+            raise ValueError("geometry targets are masked by the room maps: pass both")
+        self.pool, self.cfg, self.augment, self.rooms, self.geometry = pool, cfg, augment, rooms, geometry
         self.rng = np.random.default_rng(seed)
 
     def batch(self, plans: int, frames_per_plan: int, seq_len: int = 1) -> dict:
@@ -219,7 +242,7 @@ class Batcher:
         cfg, rng = self.cfg, self.rng
         idx = rng.choice(len(self.pool), plans, replace=False)
         plan_t, valid_t, frames, xy, yaw, plan_of, thetas = [], [], [], [], [], [], []
-        frame_room, room_maps = [], []
+        frame_room, room_maps, view_geo, plan_geo, scale = [], [], [], [], []
         for pi, i in enumerate(idx):
             fs = self.pool[i]
             n_walks, n_t = fs.xy.shape[:2]
@@ -231,6 +254,11 @@ class Batcher:
                 ij = np.clip(sel_xy.astype(int), 0, fs.plan.shape[-1] - 1)
                 frame_room.append(self.rooms[i][ij[:, 1], ij[:, 0]])
                 room_maps.append(self.rooms[i])
+            if self.geometry is not None:  # before augmentation: what the camera sees does not move
+                geo = self.geometry
+                view_geo.append(np.concatenate([geo["view_depth"][i][w, t], geo["view_window"][i][w, t]], axis=1))
+                plan_geo.append(np.concatenate([geo["plan_depth"][i], geo["plan_window"][i]]).astype(np.float32))
+                scale.append(geo["log_cells_per_m"][i])
             theta = None
             if self.augment and rng.random() < 0.8:
                 theta, sel_xy, sel_yaw = plan_affine(fs.plan.shape[-1], sel_xy, sel_yaw, rng, fs.valid)
@@ -259,6 +287,11 @@ class Batcher:
             cells = warped[:, r // 2::r, r // 2::r].round().long() - 1
             out["plan_rooms"] = cells.masked_fill(cells < 0, OUTSIDE).flatten(1)  # [P, g*g]
             out["frame_room"] = torch.from_numpy(np.concatenate(frame_room)).long()  # [B]
+        if self.geometry is not None:
+            out["view_geo"] = torch.from_numpy(np.concatenate(view_geo).astype(np.float32))  # [B, 2v]
+            out["plan_geo"] = rotate_directions(warp_plans(torch.from_numpy(np.stack(plan_geo)), thetas), thetas)
+            out["log_cells_per_m"] = torch.tensor(scale, dtype=torch.float32)  # [P]
+            out["plan_inside"] = (out["plan_rooms"] != OUTSIDE).float()  # [P, g*g] cells in a room
         return out | {
             "plans": warp_plans(torch.from_numpy(np.stack(plan_t)), thetas),
             "plan_of": plan_of,

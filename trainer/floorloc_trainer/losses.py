@@ -88,11 +88,34 @@ def smooth_weight(step: int, total: int, w0: float) -> float:
     return w0 * max(0.0, 1.0 - step / half)
 
 
+def geometry_losses(extra: dict, batch: dict) -> dict:
+    """The geometric match's heads against the ray-cast targets
+    (geometry.py): log depths by smooth L1, window hits by binary
+    cross-entropy, plan cells only inside rooms."""
+    k = extra["plan_depth"].shape[1]
+    target = batch["plan_geo"]  # [P, 2k, g, g]
+    inside = batch["plan_inside"].reshape(target.shape[0], 1, *target.shape[2:])
+    denom = (inside.sum() * k).clamp(min=1.0)
+    pd = (F.smooth_l1_loss(extra["plan_depth"], target[:, :k], reduction="none") * inside).sum() / denom
+    pw = (F.binary_cross_entropy_with_logits(extra["plan_window"], target[:, k:], reduction="none")
+          * inside).sum() / denom
+    v = extra["view_depth"].shape[1]
+    view = batch["view_geo"]
+    return {
+        "plan_depth": pd,
+        "plan_window": pw,
+        "scale": F.mse_loss(extra["log_scale"][:, 0], batch["log_cells_per_m"]),
+        "view_depth": F.smooth_l1_loss(extra["view_depth"], view[:, :v]),
+        "view_window": F.binary_cross_entropy_with_logits(extra["view_window"], view[:, v:]),
+    }
+
+
 def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, step: int,
                total_steps: int, sigma: float, weights: dict | None = None,
                cell_sigma: float = 1.0) -> tuple[torch.Tensor, dict]:
     w = {"focal": 1.0, "ce": 1.0, "vm": 0.5, "vm_cell": 0.5, "yaw_bins": 1.0, "smooth": 1.0, "norm": 0.1,
-         "cell": 1.0, "match": 0.5, "plan_room": 2.0, "img_room": 1.0} | (weights or {})
+         "cell": 1.0, "match": 0.5, "plan_room": 2.0, "img_room": 1.0,
+         "plan_depth": 1.0, "plan_window": 1.0, "scale": 1.0, "view_depth": 1.0, "view_window": 1.0} | (weights or {})
     heat, orient, kappa, extra = out["heatmap"], out["orientation"], out["kappa"], out["extra"]
     size = heat.shape[-1]
     target = gaussian_target(batch["xy"], size, sigma)
@@ -126,6 +149,8 @@ def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, 
     if "img_room" in extra and "plan_rooms" in batch:
         terms["plan_room"] = F.cross_entropy(extra["plan_room"].flatten(0, 1), batch["plan_rooms"].flatten())
         terms["img_room"] = F.cross_entropy(extra["img_room"], batch["frame_room"])
+    if "view_geo" in batch and "plan_depth" in extra:
+        terms |= geometry_losses(extra, batch)
     sw = smooth_weight(step, total_steps, w["smooth"])
     loss = sum((sw if name == "smooth" else w[name]) * v for name, v in terms.items())
     return loss, {k2: float(v.detach()) for k2, v in terms.items()}

@@ -11,15 +11,26 @@ import torch.nn.functional as F
 from torch import nn
 
 from .config import EncoderConfig, ModelConfig
+from .geometry import DIRS, VIEW_OFFSETS
 
 
 def softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
-    """softmax written as exp(x - logsumexp(x)). The same function as
+    """softmax written as exp(x - max) / sum. The same function as
     torch.softmax, but it exports as elementwise ops and reductions: tract's
     Softmax op pays a fixed cost per row, which made the many short rows of
     this model (per-cell yaw bins, sub-cell pixels, room types, attention
-    over a few frames) cost tens of milliseconds."""
-    return torch.exp(x - torch.logsumexp(x, dim=dim, keepdim=True))
+    over a few frames) cost tens of milliseconds. (exp(x - logsumexp(x))
+    is the same function too, but computes every exp twice.)"""
+    e = torch.exp(x - x.amax(dim=dim, keepdim=True))
+    return e / e.sum(dim=dim, keepdim=True)
+
+
+def mean_rows(x: torch.Tensor) -> torch.Tensor:
+    """x [B, L, C] -> [B, C], the mean over L written as a matmul with a
+    constant row of 1/L: tract's reduction over a middle axis took ~1 ms for
+    a 2304 x 96 floorplan; the matmul takes microseconds."""
+    w = torch.full((1, x.shape[1]), 1.0 / x.shape[1], dtype=x.dtype, device=x.device)
+    return torch.matmul(w, x)[:, 0]
 
 
 def log_softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -302,6 +313,32 @@ class Fusion(nn.Module):
         self.yaw_refine = nn.Conv2d(ch, k, 1)
         self.dir_refine = nn.Conv2d(ch, 2, 1)
         self.kappa_head = nn.Conv2d(ch, 1, 1)
+        # geometric match (see forward): per floorplan cell and ray direction
+        # the log distance to the first wall in cells and a window logit;
+        # the meters-to-cells scale; per frame the same along the view rays
+        if k != DIRS:
+            raise ValueError(f"yaw_bins must equal the {DIRS} ray directions of the geometric match")
+        v = len(VIEW_OFFSETS)
+        gi = cfg.image.grid
+        self.geo_plan = nn.Conv2d(c, 2 * k, 1)
+        self.geo_scale = nn.Linear(c, 1)
+        self.geo_view = nn.Sequential(nn.Linear(c * gi, cfg.geo_hidden), nn.GELU(), nn.Linear(cfg.geo_hidden, 2 * v))
+        self.geo_weight = nn.Parameter(torch.tensor([0.5, 0.5]))  # softplus -> per-ray cost weights
+        nn.init.constant_(self.geo_plan.bias[:k], math.log(8.0))
+        nn.init.constant_(self.geo_plan.bias[k:], -2.0)
+        nn.init.constant_(self.geo_scale.bias, math.log(3.0))
+        nn.init.constant_(self.geo_view[2].bias[:v], math.log(2.5))
+        nn.init.constant_(self.geo_view[2].bias[v:], -2.0)
+        # plan direction of yaw bin j seen at view offset o: bin (j + o) mod k;
+        # ray_band[j, i] = 1 there, ray_pick maps the view rays onto those (j, i)
+        band = torch.zeros(k, k)
+        pick = torch.zeros(v, k, k)
+        for o_i, o in enumerate(VIEW_OFFSETS):
+            for j in range(k):
+                band[j, (j + o) % k] = 1.0
+                pick[o_i, j, (j + o) % k] = 1.0
+        self.register_buffer("ray_band", band, persistent=False)
+        self.register_buffer("ray_pick", pick.reshape(v, k * k), persistent=False)
         theta = torch.arange(k, dtype=torch.float32) * (2 * math.pi / k)
         self.register_buffer("bin_dirs", torch.stack([torch.cos(theta), torch.sin(theta)], dim=1))  # [k, 2]
         # priors: uniform sub-cell positions, a vague yaw (kappa ~ 1),
@@ -324,19 +361,22 @@ class Fusion(nn.Module):
         for layer in self.layers:
             q = layer(q, img, plan, repeat)
         q = self.ln_out(q)[:, 0]  # [n, c]
-        x = self.plan_in(plan.transpose(1, 2).reshape(p, c, g, g))
+        plan_grid = plan.transpose(1, 2).reshape(p, c, g, g)
+        x = self.plan_in(plan_grid)
         gamma, beta = self.film(q).chunk(2, dim=1)
         x = x[:, None].expand(p, repeat, *x.shape[1:]).reshape(n, *x.shape[1:])
         x = x * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
         v = self.bin_q(q).reshape(p, repeat * k, c)
         scores = (torch.matmul(v, plan.transpose(1, 2)) * (1.0 / math.sqrt(c))).reshape(n, k, g, g)
-        match = torch.logsumexp(scores, dim=1, keepdim=True)  # [n, 1, g, g]
         # semantic match: P(the cell's room type = the room type in view)
-        img_room = self.img_room(img.mean(dim=1))  # [n, T]
+        img_room = self.img_room(mean_rows(img))  # [n, T]
         plan_room = self.plan_room(plan)  # [p, g*g, T]
         p_img = softmax(img_room, dim=1).reshape(p, repeat, -1).transpose(1, 2)  # [p, T, repeat]
         same = torch.matmul(softmax(plan_room, dim=2), p_img)  # [p, g*g, repeat]
         sem = torch.log(same.transpose(1, 2).reshape(n, 1, g, g) + 1e-4)
+        geo, geo_out = self.geometric_match(img, plan, plan_grid, repeat)
+        scores = scores + geo
+        match = torch.logsumexp(scores, dim=1, keepdim=True)  # [n, 1, g, g]
         x = self.blocks(torch.cat([x, scores, match, sem], dim=1))
         cell = match + sem + self.cell_refine(x)  # [n, 1, g, g]
         sub = cell + log_softmax(self.heat(x), dim=1)  # [n, r*r, g, g]
@@ -353,8 +393,61 @@ class Fusion(nn.Module):
         if per_cell:
             return heat, orientation, kappa, {"d": d, "d_cell": d_cell, "k_cell": k_cell, "yaw_logits": yaw_logits,
                                               "cell": cell, "match": match, "img_room": img_room,
-                                              "plan_room": plan_room}
+                                              "plan_room": plan_room} | geo_out
         return heat, orientation, kappa
+
+    def geometric_match(self, img, plan, plan_grid, repeat: int):
+        """Does the view's depth profile fit each floorplan cell and yaw bin?
+
+        Plan side (per floorplan, from its tokens): for every cell and ray
+        direction the log distance to the first wall, in cells, and whether
+        that wall is a window, plus the floorplan's log cells per meter.
+        View side (per frame, from its tokens pooled over image rows, so
+        columns keep their order): the same along the optical axis and a
+        few directions to either side, in meters. For yaw bin j the view ray
+        at offset o is compared with the plan's direction j + o:
+
+            geo[j, cell] = -w_d sum_o (log d_view(o) + log s - log d_plan(j + o, cell))^2
+                           -w_w sum_o (P_view(window, o) - P_plan(window, j + o, cell))^2
+
+        Both sides are supervised by ray casts in the synthetic world
+        (losses.geometry_losses); at run time they are only predicted.
+        Returns (geo [n, k, g, g], outputs for the losses)."""
+        n = img.shape[0]
+        p, _, g, _ = plan_grid.shape
+        k, v = self.bins, len(VIEW_OFFSETS)
+        gp = self.geo_plan(plan_grid)  # [p, 2k, g, g]
+        plan_depth, plan_window = gp[:, :k], gp[:, k:]
+        log_scale = self.geo_scale(mean_rows(plan))  # [p, 1]
+        gi = int(math.isqrt(img.shape[1]))
+        # image columns in order: tokens [n, rows, cols, c] averaged over rows
+        cols = mean_rows(img.reshape(n, gi, gi * img.shape[2])).reshape(n, -1)  # [n, gi*c]
+        gv = self.geo_view(cols)  # [n, 2v]
+        view_depth, view_window = gv[:, :v], gv[:, v:]
+        view_cells = (view_depth.reshape(p, repeat, v) + log_scale[:, :, None])  # [p, repeat, v]
+        view_win = torch.sigmoid(view_window).reshape(p, repeat, v)
+        wd, ww = F.softplus(self.geo_weight).unbind(0)
+        geo = -(wd * self._sq_dist(plan_depth, view_cells) + ww * self._sq_dist(torch.sigmoid(plan_window), view_win))
+        geo = geo.reshape(n, k, g, g)
+        return geo, {"plan_depth": plan_depth, "plan_window": plan_window, "log_scale": log_scale,
+                     "view_depth": view_depth, "view_window": view_window}
+
+    def _sq_dist(self, plan_rays: torch.Tensor, view_rays: torch.Tensor) -> torch.Tensor:
+        """sum_o (plan[j + o, cell] - view[o])^2 for plan_rays [p, k, g, g] and
+        view_rays [p, repeat, v] -> [p, repeat, k, g*g], without gathering
+        rays per cell: with B[j, i] = 1 where i = j + o for some offset o, and
+        C[j, i] = view[o] there (0 elsewhere),
+
+            sum_o plan[j+o]^2 = (B @ plan^2)[j],   sum_o plan[j+o] view[o] = (C @ plan)[j],
+
+        two [k, k] x [k, cells] matmuls per frame."""
+        p, k, g, _ = plan_rays.shape
+        rays = plan_rays.reshape(p, 1, k, g * g)
+        plan_sq = torch.matmul(self.ray_band, rays * rays)  # [p, 1, k, g*g]
+        c = torch.matmul(view_rays, self.ray_pick).reshape(p, -1, k, k)  # [p, repeat, k, k]
+        cross = torch.matmul(c, rays)  # [p, repeat, k, g*g]
+        view_sq = (view_rays * view_rays).sum(dim=2)[:, :, None, None]  # [p, repeat, 1, 1]
+        return plan_sq - 2.0 * cross + view_sq
 
 
 class SequenceAggregator(nn.Module):

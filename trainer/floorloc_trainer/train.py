@@ -67,6 +67,13 @@ def load_or_build_rooms(split: str, floors: int, cfg, cache_dir: Path | None) ->
     return cached(cache_dir, f"rooms-{cfg.name}-{split}-{floors}.pkl", lambda: build_room_maps(split, floors, cfg))
 
 
+def load_or_build_geometry(split: str, floors: int, walks: int, pool, cfg, cache_dir: Path | None) -> dict:
+    from .geometry import build_targets
+
+    return cached(cache_dir, f"geometry-{cfg.name}-{split}-{floors}x{walks}.pkl",
+                  lambda: build_targets(split, pool, cfg))
+
+
 def load_or_build_pool(split: str, floors: int, cfg, walks: int, cache_dir: Path | None):
     return cached(cache_dir, f"pool-{cfg.name}-{split}-{floors}x{walks}.pkl",
                   lambda: build_pool(split, floors, cfg, walks=walks))
@@ -112,6 +119,8 @@ def main(argv=None):
     ap.add_argument("--sigma", type=float, default=2.0, help="target Gaussian sigma, plan input pixels")
     ap.add_argument("--cell-sigma", type=float, default=1.0, help="coarse target Gaussian sigma, token cells")
     ap.add_argument("--aux", type=int, default=1, help="1: room-type losses on the semantic match's classifiers")
+    ap.add_argument("--geometry", type=int, default=1,
+                    help="1: ray-cast depth targets for the geometric match's heads (needs --aux 1)")
     ap.add_argument("--seq-from", type=float, default=0.6,
                     help="fraction of training after which every other step is a sequence batch")
     ap.add_argument("--val-every", type=int, default=250)
@@ -139,6 +148,8 @@ def main(argv=None):
     train_pool = load_or_build_pool("train", args.floors, cfg, args.walks, cache)
     val_pool = load_or_build_pool("val", args.val_floors, cfg, 1, cache)
     rooms = load_or_build_rooms("train", args.floors, cfg, cache) if args.aux else None
+    geometry = load_or_build_geometry("train", args.floors, args.walks, train_pool, cfg, cache) \
+        if args.geometry and args.aux else None
     gen_s = time.time() - t0
     print(f"pools ready in {gen_s:.0f}s: {len(train_pool)} train floors, {len(val_pool)} val floors")
 
@@ -147,7 +158,7 @@ def main(argv=None):
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "pos" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.99))
-    batcher = Batcher(train_pool, cfg, seed=args.seed, rooms=rooms)
+    batcher = Batcher(train_pool, cfg, seed=args.seed, rooms=rooms, geometry=geometry)
     start, elapsed_before = 0, 0.0
     if args.resume:
         state = torch.load(args.resume, map_location=device, weights_only=False)
@@ -175,7 +186,8 @@ def main(argv=None):
             batch["sequence"] = True
         else:
             batch = batcher.batch(args.batch_plans, args.frames_per_plan)
-        for k in ("xy", "yaw", "valid", "plan_rooms", "frame_room"):
+        for k in ("xy", "yaw", "valid", "plan_rooms", "frame_room", "view_geo", "plan_geo", "log_cells_per_m",
+                  "plan_inside"):
             if k in batch:
                 batch[k] = batch[k].to(device)
         outs = forward(model, batch, device)
@@ -188,7 +200,8 @@ def main(argv=None):
         frames_done += batch["frames"].shape[0] * batch["frames"].shape[1]
         fps = frames_done / max(1e-6, time.time() - t_train)
         bar.set_postfix(loss=f"{float(loss.detach()):.3f}", cell=f"{terms['cell']:.2f}", vm=f"{terms['vm']:.2f}",
-                        room=f"{terms.get('img_room', 0.0):.2f}", fps=f"{fps:.0f}")
+                        room=f"{terms.get('img_room', 0.0):.2f}", depth=f"{terms.get('view_depth', 0.0):.2f}",
+                        fps=f"{fps:.0f}")
         rec = {"step": step, "loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"], "grad_norm": float(gn),
                "seq": sequence, **terms}
         done = step + 1

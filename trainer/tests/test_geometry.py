@@ -1,0 +1,108 @@
+"""The geometric match's targets and its scoring: ray casts measure what they
+should, they follow the plan augmentation, the view-side target agrees with
+the renderer, and the model's expanded squared distance is the direct one."""
+import math
+
+import numpy as np
+import torch
+
+from floorloc_trainer import config, data, geometry, world
+from floorloc_trainer.data import plan_affine, rotate_directions, warp_plans
+from floorloc_trainer.model import SLoFT
+
+
+def box_mask(size=64, x0=10, y0=20, x1=50, y1=40, window_side=None):
+    m = np.zeros((size, size), np.uint8)
+    m[y0, x0:x1 + 1] = m[y1, x0:x1 + 1] = geometry.WALL_HIT
+    m[y0:y1 + 1, x0] = m[y0:y1 + 1, x1] = geometry.WALL_HIT
+    if window_side == "east":
+        m[y0 + 1:y1, x1] = geometry.WINDOW_HIT
+    return m
+
+
+def test_raycast_measures_the_distance_and_the_kind_of_the_first_wall():
+    m = box_mask(window_side="east")
+    origin = np.array([[20.5, 30.5]])
+    theta = np.array([[0.0, math.pi / 2, math.pi, -math.pi / 2]])  # +x, up (CCW), -x, down
+    d, kind = geometry.raycast(m, origin, theta, max_px=100.0, step=0.25)
+    # the first wall pixel's near edge: x = 50 to the east (window), y = 21 up, x = 11 west, y = 40 down
+    assert np.allclose(d[0], [29.5, 9.5, 9.5, 9.5], atol=0.3)
+    assert kind[0].tolist() == [geometry.WINDOW_HIT, geometry.WALL_HIT, geometry.WALL_HIT, geometry.WALL_HIT]
+    # the border stops a ray that meets no wall
+    d, kind = geometry.raycast(np.zeros((16, 16), np.uint8), np.array([[8.0, 8.0]]), np.zeros((1, 1)), 100.0)
+    assert abs(d[0, 0] - 8.0) <= 1.0 and kind[0, 0] == geometry.WALL_HIT
+
+
+def test_plan_targets_are_per_cell_and_direction_in_cells():
+    m = box_mask(size=64)
+    pd, pw = geometry.plan_depth_targets(m, grid=8, patch=4)  # 8x8 cells of 4 px, mask at 2x
+    assert pd.shape == (geometry.DIRS, 8, 8) and pw.shape == pd.shape and not pw.any()
+    # cell (row 3, col 3): centre (28, 28) in mask pixels (8 per cell); the east wall at x = 50
+    east = math.exp(float(pd[0, 3, 3])) * 4 * geometry.UPSAMPLE
+    assert abs(east - (50 - 28)) < 1.5
+
+
+def test_view_targets_agree_with_the_rendered_centre_column():
+    cfg = config.tiny()
+    floor, plan, rng = data._floor_and_plan(world.split_seeds("val", 3)[1], "val", cfg)
+    geo = data.letterbox_geometry(plan.size[0], plan.size[1], cfg.floorplan.size)
+    mask = geometry.wall_mask(floor, plan, cfg.floorplan.size)
+    poses = world.sample_walk(floor, rng, 7)
+    checked = 0
+    for pose in poses:
+        if abs(pose.pitch_deg) > 3 or abs(pose.roll_deg) > 3:
+            continue
+        _, info = world.render_view(floor, pose, 160, 120, return_info=True)
+        col = info["depth"][:, 80]
+        far = float(col[np.isfinite(col)].max())  # the wall behind any furniture at the centre column
+        xy = plan.to_px(np.array([pose.x, pose.y])) * geo.scale
+        d, _ = geometry.view_depth_targets(mask, xy[None], np.array([plan.yaw_to_plan(pose.yaw)]),
+                                           geo.scale * plan.ppm)
+        centre = math.exp(float(d[0, geometry.VIEW_OFFSETS.index(0)]))
+        assert abs(centre - far) < 0.1 * far + 0.15, (centre, far)
+        checked += 1
+    assert checked >= 2
+
+
+def test_plan_targets_follow_the_plan_augmentation():
+    """Targets computed on the original plan and then warped + direction-
+    shifted equal (up to resampling) what the warped plan itself shows."""
+    s, g, r = 64, 16, 4
+    m = box_mask(size=s * geometry.UPSAMPLE, x0=30, y0=40, x1=90, y1=80)
+    pd, pw = geometry.plan_depth_targets(m, grid=g, patch=r)
+    maps = torch.from_numpy(np.concatenate([pd, pw]).astype(np.float32))[None]
+    rng = np.random.default_rng(3)
+    theta, _, new_yaw = plan_affine(s, np.array([[30.0, 30.0]]), np.zeros(1), rng, np.ones((s, s), bool),
+                                    max_rot_deg=20, max_shift=0.0)
+    assert theta is not None and abs(float(new_yaw[0])) > math.radians(3)
+    out = rotate_directions(warp_plans(maps, [theta]), [theta])[0]
+    rot = float(new_yaw[0])
+    # the box's centre cell in the warped plan: the box centre moves with the rotation about the plan centre
+    c = np.array([s / 2, s / 2])
+    box_c = np.array([60.0, 60.0]) / geometry.UPSAMPLE
+    rm = np.array([[math.cos(rot), math.sin(rot)], [-math.sin(rot), math.cos(rot)]])
+    wc = (box_c - c) @ rm.T + c
+    i, j = int(wc[1] // r), int(wc[0] // r)
+    before = pd[:, int(box_c[1] // r), int(box_c[0] // r)].astype(np.float32)
+    # direction k of the warped plan = direction k - rot of the original
+    shift = rot / (2 * math.pi / geometry.DIRS)
+    idx = (np.arange(geometry.DIRS) - shift) % geometry.DIRS
+    expect = np.interp(idx, np.arange(geometry.DIRS + 1), np.concatenate([before, before[:1]]))
+    got = out[: geometry.DIRS, i, j].numpy()
+    assert np.abs(got - expect).mean() < 0.15
+
+
+def test_expanded_squared_distance_equals_the_direct_sum():
+    torch.manual_seed(0)
+    model = SLoFT(config.tiny()).eval()
+    f = model.fusion
+    p, rep, k, v, g = 2, 3, geometry.DIRS, len(geometry.VIEW_OFFSETS), 5
+    plan = torch.randn(p, k, g, g)
+    view = torch.randn(p, rep, v)
+    got = f._sq_dist(plan, view)
+    offs = torch.tensor(geometry.VIEW_OFFSETS)
+    want = torch.zeros(p, rep, k, g * g)
+    for j in range(k):
+        rays = plan[:, (j + offs) % k].reshape(p, v, g * g)  # [p, v, cells]
+        want[:, :, j] = ((rays[:, None] - view[..., None]) ** 2).sum(dim=2)
+    assert torch.allclose(got, want, atol=1e-4)
