@@ -11,9 +11,10 @@ use crate::service::ServiceError;
 impl From<ServiceError> for Status {
     fn from(err: ServiceError) -> Self {
         let code = match &err {
-            ServiceError::Decode { .. } | ServiceError::InvalidId(_) | ServiceError::InvalidArgument { .. } => {
-                Code::InvalidArgument
-            }
+            ServiceError::Decode { .. }
+            | ServiceError::Infer(InferError::Decode(_))
+            | ServiceError::InvalidId(_)
+            | ServiceError::InvalidArgument { .. } => Code::InvalidArgument,
             ServiceError::NotFound { .. } => Code::NotFound,
             ServiceError::FailedPrecondition(_) => Code::FailedPrecondition,
             ServiceError::Infer(InferError::Overloaded { .. })

@@ -4,7 +4,9 @@
 //! A request first takes a permit (`admit`); there are `workers +
 //! queue_capacity` of them, so a request that could only wait is refused at
 //! once (RESOURCE_EXHAUSTED) before any decoding is spent on it. With its
-//! permit it decodes, then sends a job; the reply comes back on a oneshot.
+//! permit it sends a job holding the encoded frame; the worker decodes it,
+//! runs the stages and replies on a oneshot, so a frame makes one hop off
+//! the async runtime and decoding never runs beside the inference threads.
 //! Jobs whose caller went away (client cancel, deadline) are dropped before
 //! compute.
 
@@ -16,8 +18,10 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{oneshot, OwnedSemaphorePermit, Semaphore};
 
+use crate::engine::decode::{decode, DecodeError, ImageLimits};
+use crate::engine::manifest::Normalize;
 use crate::engine::postprocess::{Estimate, Options, PostParams};
-use crate::engine::preprocess::Geometry;
+use crate::engine::preprocess::{preprocess, Geometry};
 use crate::engine::{EngineError, Preprocessed, SharedEngine, Tokens};
 use crate::metrics::Metrics;
 
@@ -41,6 +45,9 @@ pub enum InferError {
     Engine(#[from] EngineError),
     #[error("an inference worker failed: {0}")]
     Worker(String),
+    /// The frame's bytes are not an image the server takes.
+    #[error(transparent)]
+    Decode(#[from] DecodeError),
 }
 
 /// Proof of admission; released when the request is answered or dropped.
@@ -58,6 +65,8 @@ impl Drop for Permit {
 /// Wall-clock time of each stage of one job.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimes {
+    /// Decode + resize + normalise of the frame, on the worker.
+    pub decode: Duration,
     pub queue: Duration,
     pub encode: Duration,
     pub aggregate: Duration,
@@ -75,9 +84,37 @@ pub struct PostInput {
     pub options: Options,
 }
 
+/// A frame as a worker receives it.
+pub enum FrameInput {
+    /// Already a model input (the warm-up's blank frame).
+    Ready(Preprocessed),
+    /// The client's encoded image, decoded and preprocessed by the worker.
+    Encoded { bytes: Vec<u8>, limits: ImageLimits, size: usize, normalize: Normalize },
+}
+
+impl FrameInput {
+    /// Decodes, resizes, pads and normalises an encoded frame in place; a
+    /// ready one is left as it is.
+    pub fn prepare(&mut self) -> Result<(), DecodeError> {
+        if let FrameInput::Encoded { bytes, limits, size, normalize } = self {
+            let decoded = decode(bytes, limits)?;
+            *self = FrameInput::Ready(preprocess(&decoded.rgb, *size, normalize));
+        }
+        Ok(())
+    }
+
+    /// The model input, once prepared.
+    pub fn ready(&self) -> Option<&Preprocessed> {
+        match self {
+            FrameInput::Ready(p) => Some(p),
+            FrameInput::Encoded { .. } => None,
+        }
+    }
+}
+
 /// One frame to localize.
 pub struct FrameJob {
-    pub frame: Preprocessed,
+    pub frame: FrameInput,
     /// Earlier frames' image tokens, oldest first (SEQUENCE mode).
     pub history: Vec<Arc<Tokens>>,
     /// Run the sequence aggregator over history + this frame.
@@ -236,6 +273,41 @@ pub(crate) fn lower_priority(niceness: i32) {
     }
     #[cfg(not(target_os = "linux"))]
     let _ = niceness;
+}
+
+#[cfg(test)]
+mod frame_input_tests {
+    use super::FrameInput;
+    use crate::engine::decode::{DecodeError, ImageLimits};
+    use crate::engine::manifest::Normalize;
+
+    fn encoded(bytes: Vec<u8>) -> FrameInput {
+        FrameInput::Encoded {
+            bytes,
+            limits: ImageLimits { max_bytes: 1 << 20, max_side: 256, max_pixels: 256 * 256 },
+            size: 16,
+            normalize: Normalize { scale: 255.0, mean: [0.5; 3], std: [0.25; 3], pad_value: 0.0 },
+        }
+    }
+
+    #[test]
+    fn prepare_decodes_in_place_and_refuses_what_is_not_an_image() {
+        let img = image::DynamicImage::ImageRgb8(image::RgbImage::from_pixel(32, 24, image::Rgb([255, 128, 0])));
+        let mut png = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        let mut frame = encoded(png);
+        assert!(frame.ready().is_none());
+        frame.prepare().unwrap();
+        let p = frame.ready().expect("prepared");
+        assert_eq!((p.size, p.data.len()), (16, 3 * 16 * 16));
+        // red channel of a content pixel: (255 / 255 - 0.5) / 0.25
+        assert!((p.data[0] - 2.0).abs() < 1e-5, "{}", p.data[0]);
+        frame.prepare().unwrap(); // a ready frame stays as it is
+
+        let mut junk = encoded(b"junk".to_vec());
+        assert_eq!(junk.prepare(), Err(DecodeError::UnsupportedFormat));
+        assert!(junk.ready().is_none());
+    }
 }
 
 #[cfg(all(test, target_os = "linux"))]

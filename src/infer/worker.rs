@@ -83,24 +83,40 @@ impl Worker {
                 live.push((job, reply, enqueued.elapsed(), span));
             }
         }
-        if live.is_empty() {
+        let Some(span) = live.first().map(|l| l.3.clone()) else { return };
+        let _enter = span.enter();
+        // decode each frame first; one that does not decode is answered alone
+        let mut ready = Vec::with_capacity(live.len());
+        for (mut job, reply, queue, _) in live {
+            self.metrics.observe_stage(stage::QUEUE, queue.as_secs_f64());
+            let t = Instant::now();
+            match guard(|| job.frame.prepare()) {
+                Ok(()) => {
+                    let decode = t.elapsed();
+                    self.metrics.observe_stage(stage::DECODE, decode.as_secs_f64());
+                    ready.push((job, reply, queue, decode));
+                }
+                Err(err) => {
+                    let _ = reply.send(Err(err));
+                }
+            }
+        }
+        if ready.is_empty() {
             return;
         }
-        self.metrics.batch_size.observe(live.len() as f64);
-        let span = live[0].3.clone();
-        let _enter = span.enter();
-        let result = guard(|| self.run_frames(live.iter().map(|(j, _, _, _)| j).collect()));
+        self.metrics.batch_size.observe(ready.len() as f64);
+        let result = guard(|| self.run_frames(ready.iter().map(|(j, _, _, _)| j).collect()));
         match result {
             Ok(outputs) => {
-                for ((_, reply, queue, _), (tokens, estimate, mut times)) in live.into_iter().zip(outputs) {
+                for ((_, reply, queue, decode), (tokens, estimate, mut times)) in ready.into_iter().zip(outputs) {
                     times.queue = queue;
-                    self.metrics.observe_stage(stage::QUEUE, queue.as_secs_f64());
+                    times.decode = decode;
                     let _ = reply.send(Ok(FrameOutput { tokens, estimate, times }));
                 }
             }
             Err(err) => {
                 let text = err.to_string();
-                for (_, reply, _, _) in live {
+                for (_, reply, _, _) in ready {
                     let _ = reply.send(Err(InferError::Worker(text.clone())));
                 }
             }
@@ -113,7 +129,10 @@ impl Worker {
     ) -> Result<Vec<(Arc<Tokens>, crate::engine::postprocess::Estimate, StageTimes)>, InferError> {
         let engine = &*self.engine;
         let t = Instant::now();
-        let frames: Vec<_> = jobs.iter().map(|j| &j.frame).collect();
+        let frames = jobs
+            .iter()
+            .map(|j| j.frame.ready().ok_or_else(|| InferError::Worker("a frame reached the stages undecoded".into())))
+            .collect::<Result<Vec<_>, _>>()?;
         let tokens: Vec<Arc<Tokens>> = engine.encode_images(&frames)?.into_iter().map(Arc::new).collect();
         let encode = t.elapsed();
         self.metrics.observe_stage(stage::IMAGE_ENCODER, encode.as_secs_f64());

@@ -5,14 +5,12 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use super::{blocking, App, ServiceError, SessionSlot};
+use super::{App, ServiceError, SessionSlot};
 use crate::auth::Principal;
-use crate::engine::decode::decode;
 use crate::engine::postprocess::{Estimate, Options};
-use crate::engine::preprocess::preprocess;
 use crate::engine::Tokens;
 use crate::floorplans::Record;
-use crate::infer::{FrameJob, PostInput, StageTimes};
+use crate::infer::{FrameInput, FrameJob, InferError, PostInput, StageTimes};
 use crate::session::TokenRing;
 use crate::world::WorldPose;
 
@@ -107,17 +105,14 @@ impl App {
         aggregate: bool,
         options: Options,
     ) -> Result<(Localization, Arc<Tokens>), ServiceError> {
-        let limits = self.limits.frame;
-        let norm = self.spec.normalize.clone();
-        let size = self.spec.image_size;
-        let t = Instant::now();
-        let frame = blocking(move || decode(&image, &limits).map(|d| preprocess(&d.rgb, size, &norm)))
-            .await?
-            .map_err(|source| ServiceError::Decode { what: "frame image", source })?;
-        let decode_time = t.elapsed();
-        self.metrics.observe_stage(crate::metrics::stage::DECODE, decode_time.as_secs_f64());
         let frames_used = history.len() + 1;
         let plan = crate::engine::preprocess::Geometry::new(record.width, record.height, self.spec.floorplan_size);
+        let frame = FrameInput::Encoded {
+            bytes: image,
+            limits: self.limits.frame,
+            size: self.spec.image_size,
+            normalize: self.spec.normalize.clone(),
+        };
         let job = FrameJob {
             frame,
             history,
@@ -125,7 +120,10 @@ impl App {
             floorplan,
             post: PostInput { plan, pixels_per_meter: record.pixels_per_meter, params: self.post, options },
         };
-        let out = self.pool.localize(permit, job).await?;
+        let out = self.pool.localize(permit, job).await.map_err(|e| match e {
+            InferError::Decode(source) => ServiceError::Decode { what: "frame image", source },
+            other => other.into(),
+        })?;
         let e = &out.estimate;
         self.metrics.peak_probability.observe(e.peak_probability);
         self.metrics.radius_68_meters.observe(e.radius_68_m);
@@ -143,7 +141,7 @@ impl App {
             frames_used,
             etag: record.etag.clone(),
             model: self.spec.id.clone(),
-            timings: Timings { decode: decode_time, stages: out.times, total: Duration::ZERO },
+            timings: Timings { decode: out.times.decode, stages: out.times, total: Duration::ZERO },
         };
         Ok((localization, out.tokens))
     }

@@ -65,6 +65,7 @@ impl ServiceError {
             ServiceError::Infer(InferError::ShuttingDown) => "shutting_down",
             ServiceError::Infer(InferError::Engine(_)) => "engine",
             ServiceError::Infer(InferError::Worker(_)) => "worker",
+            ServiceError::Infer(InferError::Decode(_)) => "bad_image",
             ServiceError::Store(_) => "store",
             ServiceError::Auth(AuthError::Missing | AuthError::Invalid) => "unauthenticated",
             ServiceError::Auth(AuthError::Forbidden(_)) => "permission_denied",
@@ -174,7 +175,7 @@ impl App {
         let permit = self.pool.admit()?;
         let (tokens, _) = self.pool.encode_floorplan(&permit, blank(self.spec.floorplan_size)).await?;
         let job = crate::infer::FrameJob {
-            frame: blank(self.spec.image_size),
+            frame: crate::infer::FrameInput::Ready(blank(self.spec.image_size)),
             history: Vec::new(),
             aggregate: self.spec.has_aggregator(),
             floorplan: Arc::new(tokens),
