@@ -48,6 +48,7 @@ class ModelConfig:
     aggregator_mlp_ratio: float
     yaw_bins: int = 36  # orientation hypotheses per floorplan cell (= geometry.DIRS ray directions)
     geo_hidden: int = 128  # hidden width of the view-side depth head
+    geo_column: int = 48  # per-image-column features of the view-side depth head
     room_classes: int = 10  # the synthetic world's 9 room types + "no room"
     dropout: float = 0.1
     max_frames: int = 7

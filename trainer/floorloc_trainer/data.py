@@ -289,9 +289,17 @@ class Batcher:
             out["frame_room"] = torch.from_numpy(np.concatenate(frame_room)).long()  # [B]
         if self.geometry is not None:
             out["view_geo"] = torch.from_numpy(np.concatenate(view_geo).astype(np.float32))  # [B, 2v]
-            out["plan_geo"] = rotate_directions(warp_plans(torch.from_numpy(np.stack(plan_geo)), thetas), thetas)
+            # nearest, not bilinear: a bilinear mix of neighbouring cells' ray
+            # lengths across a wall is no cell's ray length. The source cell
+            # nearest to a warped cell centre is up to ~0.7 cells away; where
+            # it lies in another room than the centre (a wall between them)
+            # the cell is left out of the loss.
+            out["plan_geo"] = rotate_directions(
+                warp_plans(torch.from_numpy(np.stack(plan_geo)), thetas, mode="nearest"), thetas)
+            src = torch.from_numpy(np.stack(room_maps)[:, r // 2::r, r // 2::r]).float()[:, None] + 1.0
+            src = warp_plans(src, thetas, mode="nearest")[:, 0].round().long().flatten(1) - 1
             out["log_cells_per_m"] = torch.tensor(scale, dtype=torch.float32)  # [P]
-            out["plan_inside"] = (out["plan_rooms"] != OUTSIDE).float()  # [P, g*g] cells in a room
+            out["plan_inside"] = ((out["plan_rooms"] != OUTSIDE) & (src == out["plan_rooms"])).float()  # [P, g*g]
         return out | {
             "plans": warp_plans(torch.from_numpy(np.stack(plan_t)), thetas),
             "plan_of": plan_of,

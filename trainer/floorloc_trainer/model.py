@@ -322,7 +322,11 @@ class Fusion(nn.Module):
         gi = cfg.image.grid
         self.geo_plan = nn.Conv2d(c, 2 * k, 1)
         self.geo_scale = nn.Linear(c, 1)
-        self.geo_view = nn.Sequential(nn.Linear(c * gi, cfg.geo_hidden), nn.GELU(), nn.Linear(cfg.geo_hidden, 2 * v))
+        # per image column, its tokens top to bottom (where the wall meets the
+        # floor is what tells the distance), then all columns left to right
+        self.geo_column = nn.Linear(c * gi, cfg.geo_column)
+        self.geo_view = nn.Sequential(nn.Linear(cfg.geo_column * gi, cfg.geo_hidden), nn.GELU(),
+                                      nn.Linear(cfg.geo_hidden, 2 * v))
         self.geo_weight = nn.Parameter(torch.tensor([0.5, 0.5]))  # softplus -> per-ray cost weights
         nn.init.constant_(self.geo_plan.bias[:k], math.log(8.0))
         nn.init.constant_(self.geo_plan.bias[k:], -2.0)
@@ -402,9 +406,9 @@ class Fusion(nn.Module):
         Plan side (per floorplan, from its tokens): for every cell and ray
         direction the log distance to the first wall, in cells, and whether
         that wall is a window, plus the floorplan's log cells per meter.
-        View side (per frame, from its tokens pooled over image rows, so
-        columns keep their order): the same along the optical axis and a
-        few directions to either side, in meters. For yaw bin j the view ray
+        View side (per frame, from each image column's tokens top to
+        bottom, the columns in order): the same along the optical axis and
+        a few directions to either side, in meters. For yaw bin j the view ray
         at offset o is compared with the plan's direction j + o:
 
             geo[j, cell] = -w_d sum_o (log d_view(o) + log s - log d_plan(j + o, cell))^2
@@ -420,9 +424,9 @@ class Fusion(nn.Module):
         plan_depth, plan_window = gp[:, :k], gp[:, k:]
         log_scale = self.geo_scale(mean_rows(plan))  # [p, 1]
         gi = int(math.isqrt(img.shape[1]))
-        # image columns in order: tokens [n, rows, cols, c] averaged over rows
-        cols = mean_rows(img.reshape(n, gi, gi * img.shape[2])).reshape(n, -1)  # [n, gi*c]
-        gv = self.geo_view(cols)  # [n, 2v]
+        # image columns in order: tokens [n, rows, cols, c] -> per column its rows' tokens
+        cols = img.reshape(n, gi, gi, img.shape[2]).transpose(1, 2).reshape(n, gi, gi * img.shape[2])
+        gv = self.geo_view(F.gelu(self.geo_column(cols)).reshape(n, -1))  # [n, 2v]
         view_depth, view_window = gv[:, :v], gv[:, v:]
         view_cells = (view_depth.reshape(p, repeat, v) + log_scale[:, :, None])  # [p, repeat, v]
         view_win = torch.sigmoid(view_window).reshape(p, repeat, v)

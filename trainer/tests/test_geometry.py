@@ -65,31 +65,52 @@ def test_view_targets_agree_with_the_rendered_centre_column():
 
 
 def test_plan_targets_follow_the_plan_augmentation():
-    """Targets computed on the original plan and then warped + direction-
-    shifted equal (up to resampling) what the warped plan itself shows."""
-    s, g, r = 64, 16, 4
-    m = box_mask(size=s * geometry.UPSAMPLE, x0=30, y0=40, x1=90, y1=80)
-    pd, pw = geometry.plan_depth_targets(m, grid=g, patch=r)
+    """Targets computed on the original plan, warped (nearest) and direction-
+    shifted as the Batcher does, match targets ray-cast on the warped plan
+    itself, away from the walls."""
+    from PIL import Image, ImageDraw
+
+    s, g, r, u = 64, 16, 4, geometry.UPSAMPLE
+    corners = np.array([[15.0, 20.0], [45.0, 20.0], [45.0, 40.0], [15.0, 40.0]])  # a box, plan pixels
+
+    def draw(pts):
+        img = Image.new("L", (s * u, s * u), 0)
+        d = ImageDraw.Draw(img)
+        for a, b in zip(pts, np.roll(pts, -1, axis=0)):
+            d.line([tuple(a * u), tuple(b * u)], fill=geometry.WALL_HIT, width=u)
+        return np.asarray(img)
+
+    pd, pw = geometry.plan_depth_targets(draw(corners), grid=g, patch=r)
     maps = torch.from_numpy(np.concatenate([pd, pw]).astype(np.float32))[None]
     rng = np.random.default_rng(3)
     theta, _, new_yaw = plan_affine(s, np.array([[30.0, 30.0]]), np.zeros(1), rng, np.ones((s, s), bool),
-                                    max_rot_deg=20, max_shift=0.0)
+                                    max_rot_deg=20, max_shift=0.05)
     assert theta is not None and abs(float(new_yaw[0])) > math.radians(3)
-    out = rotate_directions(warp_plans(maps, [theta]), [theta])[0]
-    rot = float(new_yaw[0])
-    # the box's centre cell in the warped plan: the box centre moves with the rotation about the plan centre
+    out = rotate_directions(warp_plans(maps, [theta], mode="nearest"), [theta])[0, : geometry.DIRS].numpy()
+    # the same box moved as plan_affine moves labels: p' = rot (p - c) + c + t,
+    # with rot and t read back from the pull-back theta = [rot^T | b]
+    rot = theta[:, :2].T
     c = np.array([s / 2, s / 2])
-    box_c = np.array([60.0, 60.0]) / geometry.UPSAMPLE
-    rm = np.array([[math.cos(rot), math.sin(rot)], [-math.sin(rot), math.cos(rot)]])
-    wc = (box_c - c) @ rm.T + c
-    i, j = int(wc[1] // r), int(wc[0] // r)
-    before = pd[:, int(box_c[1] // r), int(box_c[0] // r)].astype(np.float32)
-    # direction k of the warped plan = direction k - rot of the original
-    shift = rot / (2 * math.pi / geometry.DIRS)
-    idx = (np.arange(geometry.DIRS) - shift) % geometry.DIRS
-    expect = np.interp(idx, np.arange(geometry.DIRS + 1), np.concatenate([before, before[:1]]))
-    got = out[: geometry.DIRS, i, j].numpy()
-    assert np.abs(got - expect).mean() < 0.15
+    off = (theta[:, 2] + 1.0 - theta[:, :2] @ np.ones(2)) * (s / 2.0)
+    t = rot @ (c - off) - c
+    moved = (corners - c) @ rot.T + c + t
+    want, _ = geometry.plan_depth_targets(draw(moved), grid=g, patch=r)
+    # cells whose centre is at least 1.5 cells inside the moved box
+    centres = (np.arange(g) + 0.5) * r
+    cx, cy = np.meshgrid(centres, centres, indexing="xy")
+    back = (np.stack([cx, cy], -1) - c - t) @ rot + c  # cell centres in the box's original frame
+    inner = ((back[..., 0] > 15 + 1.5 * r) & (back[..., 0] < 45 - 1.5 * r)
+             & (back[..., 1] > 20 + 1.5 * r) & (back[..., 1] < 40 - 1.5 * r))
+    assert inner.sum() >= 4
+    err = np.abs(out[:, inner] - want.astype(np.float32)[:, inner])
+    assert np.median(err) < 0.15 and np.mean(err) < 0.25, (np.median(err), np.mean(err))
+    # and the check has teeth: shifting the directions the wrong way is caught
+    flipped = theta.copy()
+    flipped[0, 1], flipped[1, 0] = -theta[0, 1], -theta[1, 0]  # the opposite rotation
+    wrong = rotate_directions(warp_plans(maps, [theta], mode="nearest"), [flipped])
+    bad = np.abs(wrong[0, : geometry.DIRS].numpy()[:, inner] - want.astype(np.float32)[:, inner])
+    assert np.mean(bad) > 2 * np.mean(err), (np.mean(bad), np.mean(err))
+    print("augmentation target error", float(np.mean(err)), "with the opposite shift", float(np.mean(bad)))
 
 
 def test_expanded_squared_distance_equals_the_direct_sum():
