@@ -115,7 +115,11 @@ def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, 
                cell_sigma: float = 1.0) -> tuple[torch.Tensor, dict]:
     w = {"focal": 1.0, "ce": 1.0, "vm": 0.5, "vm_cell": 0.5, "yaw_bins": 1.0, "smooth": 1.0, "norm": 0.1,
          "cell": 1.0, "match": 0.5, "plan_room": 2.0, "img_room": 1.0,
-         "plan_depth": 1.0, "plan_window": 1.0, "scale": 1.0, "view_depth": 1.0, "view_window": 1.0} | (weights or {})
+         # the view-side depth head shares the image encoder with every other
+         # term, and gradients are clipped as a whole: at weight 1 it stayed
+         # near the constant prediction (0.17) for 300 steps, where alone it
+         # reached 0.09
+         "plan_depth": 2.0, "plan_window": 1.0, "scale": 1.0, "view_depth": 8.0, "view_window": 2.0} | (weights or {})
     heat, orient, kappa, extra = out["heatmap"], out["orientation"], out["kappa"], out["extra"]
     size = heat.shape[-1]
     target = gaussian_target(batch["xy"], size, sigma)
