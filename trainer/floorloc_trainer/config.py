@@ -46,7 +46,9 @@ class ModelConfig:
     aggregator_layers: int  # pairs of (spatial, temporal) self-attention layers
     aggregator_heads: int
     aggregator_mlp_ratio: float
-    yaw_bins: int = 36  # orientation hypotheses per floorplan cell (= geometry.DIRS ray directions)
+    yaw_bins: int = 12  # orientation hypotheses per floorplan cell (geometric: = geometry.DIRS)
+    # the geometric match (model.Fusion.geometric_match): an experiment, see trainer/README.md
+    geometric: bool = False
     geo_hidden: int = 128  # hidden width of the view-side depth head
     geo_column: int = 48  # per-image-column features of the view-side depth head
     room_classes: int = 10  # the synthetic world's 9 room types + "no room"
@@ -94,7 +96,14 @@ def tiny() -> ModelConfig:
     )
 
 
-CONFIGS = {"paper": paper, "tiny": tiny}
+def tiny_geo() -> ModelConfig:
+    """`tiny` with the geometric match (36 yaw bins = its ray directions)."""
+    from dataclasses import replace
+
+    return replace(tiny(), name="sloft-tiny-geo", yaw_bins=36, geometric=True)
+
+
+CONFIGS = {"paper": paper, "tiny": tiny, "tiny-geo": tiny_geo}
 
 
 def get(name: str) -> ModelConfig:

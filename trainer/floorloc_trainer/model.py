@@ -313,6 +313,24 @@ class Fusion(nn.Module):
         self.yaw_refine = nn.Conv2d(ch, k, 1)
         self.dir_refine = nn.Conv2d(ch, 2, 1)
         self.kappa_head = nn.Conv2d(ch, 1, 1)
+        self.geometric = cfg.geometric
+        if cfg.geometric:
+            self._init_geometric(cfg)
+        theta = torch.arange(k, dtype=torch.float32) * (2 * math.pi / k)
+        self.register_buffer("bin_dirs", torch.stack([torch.cos(theta), torch.sin(theta)], dim=1))  # [k, 2]
+        # priors: uniform sub-cell positions, a vague yaw (kappa ~ 1),
+        # refinements starting at zero
+        for m in (self.cell_refine, self.heat, self.yaw_refine, self.dir_refine):
+            nn.init.zeros_(m.weight)
+            nn.init.zeros_(m.bias)
+        nn.init.constant_(self.kappa_head.bias, math.log(1.0 / (cfg.kappa_scale - 1.0)))
+        # a pixel probability of ~1 % before training (focal loss practice):
+        # match ~ log(yaw_bins), sub-cell log-probabilities ~ -log(r*r)
+        nn.init.constant_(self.cell_refine.bias, -4.6 - math.log(k) + math.log(self.r * self.r))
+
+    def _init_geometric(self, cfg: ModelConfig):
+        """The heads of the geometric match (see geometric_match)."""
+        c, k = cfg.dim, self.bins
         # geometric match (see forward): per floorplan cell and ray direction
         # the log distance to the first wall in cells and a window logit;
         # the meters-to-cells scale; per frame the same along the view rays
@@ -343,17 +361,6 @@ class Fusion(nn.Module):
                 pick[o_i, j, (j + o) % k] = 1.0
         self.register_buffer("ray_band", band, persistent=False)
         self.register_buffer("ray_pick", pick.reshape(v, k * k), persistent=False)
-        theta = torch.arange(k, dtype=torch.float32) * (2 * math.pi / k)
-        self.register_buffer("bin_dirs", torch.stack([torch.cos(theta), torch.sin(theta)], dim=1))  # [k, 2]
-        # priors: uniform sub-cell positions, a vague yaw (kappa ~ 1),
-        # refinements starting at zero
-        for m in (self.cell_refine, self.heat, self.yaw_refine, self.dir_refine):
-            nn.init.zeros_(m.weight)
-            nn.init.zeros_(m.bias)
-        nn.init.constant_(self.kappa_head.bias, math.log(1.0 / (cfg.kappa_scale - 1.0)))
-        # a pixel probability of ~1 % before training (focal loss practice):
-        # match ~ log(yaw_bins), sub-cell log-probabilities ~ -log(r*r)
-        nn.init.constant_(self.cell_refine.bias, -4.6 - math.log(k) + math.log(self.r * self.r))
 
     def forward(self, img: torch.Tensor, plan: torch.Tensor, per_cell: bool = False, repeat: int = 1):
         """repeat (training only): plan holds each distinct floorplan once and
@@ -378,8 +385,10 @@ class Fusion(nn.Module):
         p_img = softmax(img_room, dim=1).reshape(p, repeat, -1).transpose(1, 2)  # [p, T, repeat]
         same = torch.matmul(softmax(plan_room, dim=2), p_img)  # [p, g*g, repeat]
         sem = torch.log(same.transpose(1, 2).reshape(n, 1, g, g) + 1e-4)
-        geo, geo_out = self.geometric_match(img, plan, plan_grid, repeat)
-        scores = scores + geo
+        geo_out = {}
+        if self.geometric:
+            geo, geo_out = self.geometric_match(img, plan, plan_grid, repeat)
+            scores = scores + geo
         match = torch.logsumexp(scores, dim=1, keepdim=True)  # [n, 1, g, g]
         x = self.blocks(torch.cat([x, scores, match, sem], dim=1))
         cell = match + sem + self.cell_refine(x)  # [n, 1, g, g]

@@ -119,8 +119,6 @@ def main(argv=None):
     ap.add_argument("--sigma", type=float, default=2.0, help="target Gaussian sigma, plan input pixels")
     ap.add_argument("--cell-sigma", type=float, default=1.0, help="coarse target Gaussian sigma, token cells")
     ap.add_argument("--aux", type=int, default=1, help="1: room-type losses on the semantic match's classifiers")
-    ap.add_argument("--geometry", type=int, default=1,
-                    help="1: ray-cast depth targets for the geometric match's heads (needs --aux 1)")
     ap.add_argument("--seq-from", type=float, default=0.6,
                     help="fraction of training after which every other step is a sequence batch")
     ap.add_argument("--val-every", type=int, default=250)
@@ -148,8 +146,10 @@ def main(argv=None):
     train_pool = load_or_build_pool("train", args.floors, cfg, args.walks, cache)
     val_pool = load_or_build_pool("val", args.val_floors, cfg, 1, cache)
     rooms = load_or_build_rooms("train", args.floors, cfg, cache) if args.aux else None
+    if cfg.geometric and not args.aux:
+        raise SystemExit("the geometric match's targets are masked by the room maps: it needs --aux 1")
     geometry = load_or_build_geometry("train", args.floors, args.walks, train_pool, cfg, cache) \
-        if args.geometry and args.aux else None
+        if cfg.geometric else None
     gen_s = time.time() - t0
     print(f"pools ready in {gen_s:.0f}s: {len(train_pool)} train floors, {len(val_pool)} val floors")
 

@@ -115,7 +115,7 @@ def test_plan_targets_follow_the_plan_augmentation():
 
 def test_expanded_squared_distance_equals_the_direct_sum():
     torch.manual_seed(0)
-    model = SLoFT(config.tiny()).eval()
+    model = SLoFT(config.tiny_geo()).eval()
     f = model.fusion
     p, rep, k, v, g = 2, 3, geometry.DIRS, len(geometry.VIEW_OFFSETS), 5
     plan = torch.randn(p, k, g, g)

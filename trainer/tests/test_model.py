@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from floorloc_trainer import config
@@ -65,8 +66,9 @@ def test_paper_config_is_the_paper_size():
     assert 8e6 < count_params(m.aggregator) < 10e6  # ~9M as in the paper
 
 
-def test_shared_floorplan_training_path_equals_the_exported_path():
-    cfg = config.tiny()
+@pytest.mark.parametrize("name", ["tiny", "tiny-geo"])
+def test_shared_floorplan_training_path_equals_the_exported_path(name):
+    cfg = config.get(name)
     m = SLoFT(cfg).eval()
     plans = torch.randn(2, cfg.floorplan.tokens, cfg.dim)
     img = torch.randn(6, cfg.image.tokens, cfg.dim)
