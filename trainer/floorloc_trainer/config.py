@@ -49,6 +49,10 @@ class ModelConfig:
     yaw_bins: int = 12  # orientation hypotheses per floorplan cell (geometric: = geometry.DIRS)
     # the geometric match (model.Fusion.geometric_match): an experiment, see trainer/README.md
     geometric: bool = False
+    # plan side of the geometric match: "conv" (a 1x1 head per cell) or "march" (a predicted
+    # wall map marched along each direction, geo_march_cells cells of 1 cell steps)
+    geo_plan: str = "conv"
+    geo_march_cells: int = 48
     geo_hidden: int = 128  # hidden width of the view-side depth head
     geo_column: int = 48  # per-image-column features of the view-side depth head
     room_classes: int = 10  # the synthetic world's 9 room types + "no room"
@@ -103,7 +107,14 @@ def tiny_geo() -> ModelConfig:
     return replace(tiny(), name="sloft-tiny-geo", yaw_bins=36, geometric=True)
 
 
-CONFIGS = {"paper": paper, "tiny": tiny, "tiny-geo": tiny_geo}
+def tiny_geo_march() -> ModelConfig:
+    """`tiny-geo` whose plan side marches a predicted wall map."""
+    from dataclasses import replace
+
+    return replace(tiny_geo(), name="sloft-tiny-geo-march", geo_plan="march")
+
+
+CONFIGS = {"paper": paper, "tiny": tiny, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march}
 
 
 def get(name: str) -> ModelConfig:

@@ -300,6 +300,9 @@ class Batcher:
             src = warp_plans(src, thetas, mode="nearest")[:, 0].round().long().flatten(1) - 1
             out["log_cells_per_m"] = torch.tensor(scale, dtype=torch.float32)  # [P]
             out["plan_inside"] = ((out["plan_rooms"] != OUTSIDE) & (src == out["plan_rooms"])).float()  # [P, g*g]
+            if "plan_wall" in geo:  # the wall map a marched plan side predicts, moved like the plan
+                walls = torch.from_numpy(np.stack([geo["plan_wall"][i] for i in idx])).float()[:, None]
+                out["plan_wall"] = warp_plans(walls, thetas, mode="nearest")[:, 0].round().long().flatten(1)
         return out | {
             "plans": warp_plans(torch.from_numpy(np.stack(plan_t)), thetas),
             "plan_of": plan_of,

@@ -96,6 +96,15 @@ def plan_depth_targets(mask: np.ndarray, grid: int, patch: int) -> tuple[np.ndar
     return d, (k == WINDOW_HIT).T.reshape(DIRS, grid, grid)
 
 
+def plan_wall_targets(mask: np.ndarray, grid: int) -> np.ndarray:
+    """uint8 [grid, grid]: per token cell, WINDOW_HIT if a window passes
+    through it, else WALL_HIT if a wall does, else 0 (the wall map the
+    marched plan side predicts)."""
+    s = mask.shape[0] // grid
+    blocks = mask[: grid * s, : grid * s].reshape(grid, s, grid, s)
+    return blocks.max(axis=(1, 3)).astype(np.uint8)
+
+
 def view_depth_targets(mask: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
                        px_per_m: float) -> tuple[np.ndarray, np.ndarray]:
     """(float32 [..., len(VIEW_OFFSETS)] log meters to the first wall from
@@ -123,6 +132,7 @@ def floor_targets(seed: int, split: str, cfg: ModelConfig, xy: np.ndarray, yaw: 
     pd, pw = plan_depth_targets(mask, cfg.floorplan.grid, cfg.floorplan.patch)
     vd, vw = view_depth_targets(mask, xy, yaw, px_per_m)
     return {"plan_depth": pd, "plan_window": pw, "view_depth": vd, "view_window": vw,
+            "plan_wall": plan_wall_targets(mask, cfg.floorplan.grid),
             "log_cells_per_m": float(math.log(px_per_m / cfg.floorplan.patch))}
 
 

@@ -101,7 +101,15 @@ def geometry_losses(extra: dict, batch: dict) -> dict:
           * inside).sum() / denom
     v = extra["view_depth"].shape[1]
     view = batch["view_geo"]
-    return {
+    march = {}
+    if "plan_wall" in extra and "plan_wall" in batch:
+        # the marched plan side's wall map: wall or not everywhere, window or not where a wall is
+        logits, target = extra["plan_wall"], batch["plan_wall"]
+        wall = (target > 0).float()
+        march["plan_wall"] = F.binary_cross_entropy_with_logits(logits[:, 0], wall)
+        march["plan_wall_window"] = (F.binary_cross_entropy_with_logits(
+            logits[:, 1], (target == 2).float(), reduction="none") * wall).sum() / wall.sum().clamp(min=1.0)
+    return march | {
         "plan_depth": pd,
         "plan_window": pw,
         "scale": F.mse_loss(extra["log_scale"][:, 0], batch["log_cells_per_m"]),
@@ -119,7 +127,8 @@ def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, 
          # term, and gradients are clipped as a whole: at weight 1 it stayed
          # near the constant prediction (0.17) for 300 steps, where alone it
          # reached 0.09
-         "plan_depth": 2.0, "plan_window": 1.0, "scale": 1.0, "view_depth": 8.0, "view_window": 2.0} | (weights or {})
+         "plan_depth": 2.0, "plan_window": 1.0, "scale": 1.0, "view_depth": 8.0, "view_window": 2.0,
+         "plan_wall": 2.0, "plan_wall_window": 1.0} | (weights or {})
     heat, orient, kappa, extra = out["heatmap"], out["orientation"], out["kappa"], out["extra"]
     size = heat.shape[-1]
     target = gaussian_target(batch["xy"], size, sigma)

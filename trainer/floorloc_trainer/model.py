@@ -338,7 +338,13 @@ class Fusion(nn.Module):
             raise ValueError(f"yaw_bins must equal the {DIRS} ray directions of the geometric match")
         v = len(VIEW_OFFSETS)
         gi = cfg.image.grid
-        self.geo_plan = nn.Conv2d(c, 2 * k, 1)
+        self.march = cfg.geo_plan == "march"
+        if cfg.geo_plan not in ("conv", "march"):
+            raise ValueError(f"geo_plan must be 'conv' or 'march', not {cfg.geo_plan!r}")
+        if self.march:
+            self._init_march(cfg)
+        else:
+            self.geo_plan = nn.Conv2d(c, 2 * k, 1)
         self.geo_scale = nn.Linear(c, 1)
         # per image column, its tokens top to bottom (where the wall meets the
         # floor is what tells the distance), then all columns left to right
@@ -346,8 +352,9 @@ class Fusion(nn.Module):
         self.geo_view = nn.Sequential(nn.Linear(cfg.geo_column * gi, cfg.geo_hidden), nn.GELU(),
                                       nn.Linear(cfg.geo_hidden, 2 * v))
         self.geo_weight = nn.Parameter(torch.tensor([0.5, 0.5]))  # softplus -> per-ray cost weights
-        nn.init.constant_(self.geo_plan.bias[:k], math.log(8.0))
-        nn.init.constant_(self.geo_plan.bias[k:], -2.0)
+        if not self.march:
+            nn.init.constant_(self.geo_plan.bias[:k], math.log(8.0))
+            nn.init.constant_(self.geo_plan.bias[k:], -2.0)
         nn.init.constant_(self.geo_scale.bias, math.log(3.0))
         nn.init.constant_(self.geo_view[2].bias[:v], math.log(2.5))
         nn.init.constant_(self.geo_view[2].bias[v:], -2.0)
@@ -361,6 +368,45 @@ class Fusion(nn.Module):
                 pick[o_i, j, (j + o) % k] = 1.0
         self.register_buffer("ray_band", band, persistent=False)
         self.register_buffer("ray_pick", pick.reshape(v, k * k), persistent=False)
+
+    def _init_march(self, cfg: ModelConfig):
+        """A wall / window logit per cell, and for every cell, direction and
+        step (1 cell apart, out to geo_march_cells) the flat index of the
+        cell the ray is in (g*g: outside the plan, which counts as a wall)."""
+        g, k, steps = cfg.floorplan.grid, self.bins, cfg.geo_march_cells
+        self.geo_wall = nn.Conv2d(cfg.dim, 2, 1)
+        nn.init.constant_(self.geo_wall.bias, -2.0)
+        theta = torch.arange(k, dtype=torch.float64) * (2 * math.pi / k)
+        t = torch.arange(1, steps + 1, dtype=torch.float64)
+        rows, cols = torch.meshgrid(torch.arange(g, dtype=torch.float64), torch.arange(g, dtype=torch.float64),
+                                    indexing="ij")
+        x = cols.reshape(1, 1, -1) + t[None, :, None] * torch.cos(theta)[:, None, None]  # [k, steps, g*g]
+        y = rows.reshape(1, 1, -1) - t[None, :, None] * torch.sin(theta)[:, None, None]
+        ix, iy = torch.round(x).long(), torch.round(y).long()
+        inside = (ix >= 0) & (iy >= 0) & (ix < g) & (iy < g)
+        self.register_buffer("ray_cells", torch.where(inside, iy * g + ix, g * g).reshape(-1), persistent=False)
+
+    def _march(self, plan_grid: torch.Tensor):
+        """Per cell and direction: log expected distance (cells) to the first
+        wall of the predicted wall map, and the logit of that wall being a
+        window. The ray passes step m with probability T_m = prod_{i<=m}
+        (1 - wall_i); E[distance] = 0.5 + sum_m T_m."""
+        p, _, g, _ = plan_grid.shape
+        k = self.bins
+        logits = self.geo_wall(plan_grid).reshape(p, 2, g * g)
+        wall = torch.sigmoid(logits[:, 0]) * 0.999
+        window = torch.sigmoid(logits[:, 1])
+        edge = torch.full((p, 1), math.log(1e-3), dtype=wall.dtype, device=wall.device)
+        log_pass = torch.cat([torch.log1p(-wall), edge], dim=1)  # [p, g*g + 1]
+        steps = self.ray_cells.numel() // (k * g * g)
+        taps = log_pass[:, self.ray_cells].reshape(p, k, steps, g * g)
+        passed = torch.exp(torch.cumsum(taps, dim=2))  # T_m
+        depth = 0.5 + passed.sum(dim=2)  # [p, k, g*g]
+        before = torch.cat([torch.ones_like(passed[:, :, :1]), passed[:, :, :-1]], dim=2)
+        win = torch.cat([window, torch.zeros_like(window[:, :1])], dim=1)[:, self.ray_cells].reshape(p, k, steps, g * g)
+        p_window = ((before - passed) * win).sum(dim=2).clamp(1e-4, 1 - 1e-4)
+        return (torch.log(depth).reshape(p, k, g, g), torch.logit(p_window).reshape(p, k, g, g),
+                logits)
 
     def forward(self, img: torch.Tensor, plan: torch.Tensor, per_cell: bool = False, repeat: int = 1):
         """repeat (training only): plan holds each distinct floorplan once and
@@ -429,8 +475,12 @@ class Fusion(nn.Module):
         n = img.shape[0]
         p, _, g, _ = plan_grid.shape
         k, v = self.bins, len(VIEW_OFFSETS)
-        gp = self.geo_plan(plan_grid)  # [p, 2k, g, g]
-        plan_depth, plan_window = gp[:, :k], gp[:, k:]
+        march = {}
+        if self.march:
+            plan_depth, plan_window, march["plan_wall"] = self._march(plan_grid)
+        else:
+            gp = self.geo_plan(plan_grid)  # [p, 2k, g, g]
+            plan_depth, plan_window = gp[:, :k], gp[:, k:]
         log_scale = self.geo_scale(mean_rows(plan))  # [p, 1]
         gi = int(math.isqrt(img.shape[1]))
         # image columns in order: tokens [n, rows, cols, c] -> per column its rows' tokens
@@ -443,7 +493,7 @@ class Fusion(nn.Module):
         geo = -(wd * self._sq_dist(plan_depth, view_cells) + ww * self._sq_dist(torch.sigmoid(plan_window), view_win))
         geo = geo.reshape(n, k, g, g)
         return geo, {"plan_depth": plan_depth, "plan_window": plan_window, "log_scale": log_scale,
-                     "view_depth": view_depth, "view_window": view_window}
+                     "view_depth": view_depth, "view_window": view_window} | march
 
     def _sq_dist(self, plan_rays: torch.Tensor, view_rays: torch.Tensor) -> torch.Tensor:
         """sum_o (plan[j + o, cell] - view[o])^2 for plan_rays [p, k, g, g] and

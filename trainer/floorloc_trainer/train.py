@@ -187,7 +187,7 @@ def main(argv=None):
         else:
             batch = batcher.batch(args.batch_plans, args.frames_per_plan)
         for k in ("xy", "yaw", "valid", "plan_rooms", "frame_room", "view_geo", "plan_geo", "log_cells_per_m",
-                  "plan_inside"):
+                  "plan_inside", "plan_wall"):
             if k in batch:
                 batch[k] = batch[k].to(device)
         outs = forward(model, batch, device)

@@ -127,3 +127,33 @@ def test_expanded_squared_distance_equals_the_direct_sum():
         rays = plan[:, (j + offs) % k].reshape(p, v, g * g)  # [p, v, cells]
         want[:, :, j] = ((rays[:, None] - view[..., None]) ** 2).sum(dim=2)
     assert torch.allclose(got, want, atol=1e-4)
+
+
+def test_marching_the_true_wall_map_measures_the_ray_cast_distances():
+    """The marched plan side, handed the true wall map of a real floor,
+    agrees with the fine ray casts it is trained against."""
+    cfg = config.tiny_geo_march()
+    fusion = SLoFT(cfg).fusion.eval()
+    floor, plan, _ = data._floor_and_plan(world.split_seeds("val", 2)[0], "val", cfg)
+    mask = geometry.wall_mask(floor, plan, cfg.floorplan.size)
+    g = cfg.floorplan.grid
+    walls = geometry.plan_wall_targets(mask, g)
+    want, want_win = geometry.plan_depth_targets(mask, g, cfg.floorplan.patch)
+    rooms = data.room_map(floor.seed, "val", cfg)[2::4, 2::4]
+    grid = torch.zeros(1, cfg.dim, g, g)  # channel 0: wall logit, 1: window logit, passed through the 1x1 head
+    grid[0, 0] = torch.from_numpy(np.where(walls > 0, 12.0, -12.0))
+    grid[0, 1] = torch.from_numpy(np.where(walls == 2, 12.0, -12.0))
+    with torch.no_grad():
+        fusion.geo_wall.weight.zero_()
+        fusion.geo_wall.bias.zero_()
+        fusion.geo_wall.weight[0, 0] = 1.0
+        fusion.geo_wall.weight[1, 1] = 1.0
+        depth, win_logit, _ = fusion._march(grid)
+    inside = (rooms != data.OUTSIDE) & (walls == 0)
+    err = np.abs(depth[0].numpy()[:, inside] - want.astype(np.float32)[:, inside])
+    print("marched vs cast: median abs log error", float(np.median(err)), "mean", float(err.mean()))
+    assert np.median(err) < 0.25, np.median(err)
+    # the window flag of the first wall hit agrees for most rays
+    agree = ((win_logit[0].numpy() > 0) == want_win)[:, inside].mean()
+    print("window flag agreement", float(agree))
+    assert agree > 0.9, agree
