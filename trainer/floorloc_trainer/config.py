@@ -53,6 +53,13 @@ class ModelConfig:
     # wall map marched along each direction, geo_march_cells cells of 1 cell steps)
     geo_plan: str = "conv"
     geo_march_cells: int = 48
+    # name of the generated data (pools, room maps) this configuration trains on:
+    # configurations with the same input sizes share it ("" = name)
+    data: str = ""
+
+    @property
+    def data_name(self) -> str:
+        return self.data or self.name
     geo_hidden: int = 128  # hidden width of the view-side depth head
     geo_column: int = 48  # per-image-column features of the view-side depth head
     room_classes: int = 10  # the synthetic world's 9 room types + "no room"
@@ -104,7 +111,7 @@ def tiny_geo() -> ModelConfig:
     """`tiny` with the geometric match (36 yaw bins = its ray directions)."""
     from dataclasses import replace
 
-    return replace(tiny(), name="sloft-tiny-geo", yaw_bins=36, geometric=True)
+    return replace(tiny(), name="sloft-tiny-geo", data="sloft-tiny", yaw_bins=36, geometric=True)
 
 
 def tiny_geo_march() -> ModelConfig:

@@ -64,18 +64,18 @@ def cached(cache_dir: Path | None, name: str, build):
 
 
 def load_or_build_rooms(split: str, floors: int, cfg, cache_dir: Path | None) -> np.ndarray:
-    return cached(cache_dir, f"rooms-{cfg.name}-{split}-{floors}.pkl", lambda: build_room_maps(split, floors, cfg))
+    return cached(cache_dir, f"rooms-{cfg.data_name}-{split}-{floors}.pkl", lambda: build_room_maps(split, floors, cfg))
 
 
 def load_or_build_geometry(split: str, floors: int, walks: int, pool, cfg, cache_dir: Path | None) -> dict:
     from .geometry import build_targets
 
-    return cached(cache_dir, f"geometry-{cfg.name}-{split}-{floors}x{walks}.pkl",
+    return cached(cache_dir, f"geometry-v2-{cfg.data_name}-{split}-{floors}x{walks}.pkl",
                   lambda: build_targets(split, pool, cfg))
 
 
 def load_or_build_pool(split: str, floors: int, cfg, walks: int, cache_dir: Path | None):
-    return cached(cache_dir, f"pool-{cfg.name}-{split}-{floors}x{walks}.pkl",
+    return cached(cache_dir, f"pool-{cfg.data_name}-{split}-{floors}x{walks}.pkl",
                   lambda: build_pool(split, floors, cfg, walks=walks))
 
 
