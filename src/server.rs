@@ -180,7 +180,7 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     let (threads, niceness) = (config.intra_op_threads, config.worker_niceness);
     // Loaded on a thread of its own, lowered like the inference threads: the
     // intra-op pool's threads start here and inherit its priority (the
-    // blocking pool's threads go on serving decode work at full priority).
+    // blocking pool's threads go on serving floorplan decoding and storage at full priority).
     let (loaded_tx, loaded) = tokio::sync::oneshot::channel();
     std::thread::Builder::new().name("floorloc-load".into()).spawn(move || {
         crate::infer::lower_priority(niceness);

@@ -108,7 +108,7 @@ impl From<FloorplanInfo> for pb::Floorplan {
 pub fn timings(t: &crate::service::Timings) -> pb::Timings {
     let s = &t.stages;
     pb::Timings {
-        decode_ms: ms(t.decode),
+        decode_ms: ms(s.decode),
         queue_ms: ms(s.queue),
         encode_ms: ms(s.encode),
         aggregate_ms: ms(s.aggregate),

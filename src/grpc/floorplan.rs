@@ -50,7 +50,7 @@ impl FloorplanService for FloorplanApi {
         let cmd = PutFloorplan::try_from(request.into_inner()).failing(app)?;
         Span::current().record("building", cmd.building.as_str()).record("floor", cmd.floor.as_str());
         let out = app.put_floorplan(&principal, cmd).await.failing(app)?;
-        let t = Timings { decode: out.decode, stages: out.times, total: started.elapsed() };
+        let t = Timings { stages: out.times, total: started.elapsed() };
         Ok(Response::new(pb::PutFloorplanResponse {
             floorplan: Some(out.info.into()),
             created: out.created,

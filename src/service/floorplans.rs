@@ -31,7 +31,7 @@ pub struct FloorplanInfo {
 pub struct PutOutcome {
     pub info: FloorplanInfo,
     pub created: bool,
-    pub decode: Duration,
+    /// Per stage, the floorplan's decode included.
     pub times: StageTimes,
 }
 
@@ -126,7 +126,7 @@ impl App {
         self.refresh_cache_gauges();
         self.metrics.floorplans.set(self.registry.len() as i64);
         tracing::info!(building = %key.building, floor = %key.floor, created, "floorplan stored");
-        Ok(PutOutcome { info: self.info(record), created, decode: decode_time, times })
+        Ok(PutOutcome { info: self.info(record), created, times: StageTimes { decode: decode_time, ..times } })
     }
 
     pub async fn get_floorplan(

@@ -41,7 +41,7 @@ pub struct StreamConfig {
 /// Server-side time per stage, for the client and the load generator.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Timings {
-    pub decode: Duration,
+    /// Per stage, decode included.
     pub stages: StageTimes,
     pub total: Duration,
 }
@@ -141,7 +141,7 @@ impl App {
             frames_used,
             etag: record.etag.clone(),
             model: self.spec.id.clone(),
-            timings: Timings { decode: out.times.decode, stages: out.times, total: Duration::ZERO },
+            timings: Timings { stages: out.times, total: Duration::ZERO },
         };
         Ok((localization, out.tokens))
     }
