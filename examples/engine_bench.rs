@@ -57,7 +57,7 @@ impl Inputs {
             geometry: Geometry::new(size as u32, size as u32, size),
         };
         let frames = spec.max_frames.max(1);
-        let plan_tokens = Tokens::new(spec.floorplan_tokens, spec.dim, noise(spec.floorplan_tokens * spec.dim, 3));
+        let plan_tokens = Tokens::new(spec.floorplan_tokens, spec.floorplan_dim, noise(spec.floorplan_tokens * spec.floorplan_dim, 3));
         let frame_tokens: Vec<Tokens> = (0..frames)
             .map(|i| Tokens::new(spec.image_tokens, spec.dim, noise(spec.image_tokens * spec.dim, 4 + i as u64)))
             .collect();

@@ -241,7 +241,7 @@ async fn health_reflection_metrics_and_paging() {
     assert_eq!(got.image, d.plan);
 
     let spec = engine().spec().clone();
-    let cache_bytes = format!("floorloc_token_cache_bytes {}", 3 * spec.floorplan_tokens * spec.dim * 4);
+    let cache_bytes = format!("floorloc_token_cache_bytes {}", 3 * spec.floorplan_tokens * spec.floorplan_dim * 4);
     let text = scrape(server.metrics_addr).await;
     for name in [
         "grpc_server_handled_total{grpc_code=\"OK\",grpc_method=\"PutFloorplan\"",

@@ -35,6 +35,11 @@ pub struct InputShape {
     pub patch: usize,
     pub grid: usize,
     pub tokens: usize,
+    /// Width of this stage's tokens when it differs from the model `dim`:
+    /// a floorplan stage may append per-cell features that the fusion
+    /// reads (sloft-tiny 0.3: the marched wall distances). Absent = `dim`.
+    #[serde(default)]
+    pub dim: Option<usize>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -103,6 +108,9 @@ pub struct ModelSpec {
     pub dim: usize,
     pub floorplan_size: usize,
     pub floorplan_tokens: usize,
+    /// Width of a floorplan token (the cached floorplan is
+    /// `floorplan_tokens x floorplan_dim`): `dim` unless the manifest says more.
+    pub floorplan_dim: usize,
     pub image_size: usize,
     pub image_tokens: usize,
     pub heatmap_size: usize,
@@ -175,6 +183,13 @@ impl Manifest {
         if self.dim == 0 || self.heatmap.size == 0 || self.heatmap.size > self.floorplan.size {
             return Err(bad("dim must be > 0 and 0 < heatmap.size <= floorplan.size".into()));
         }
+        if self.image.dim.is_some_and(|d| d != self.dim) {
+            return Err(bad("image.dim must equal dim (image tokens feed the aggregator and the fusion)".into()));
+        }
+        let floorplan_dim = self.floorplan.dim.unwrap_or(self.dim);
+        if floorplan_dim < self.dim {
+            return Err(bad(format!("floorplan.dim {floorplan_dim} is below dim {}", self.dim)));
+        }
         let max_frames = match (&self.stages.sequence_aggregator, &self.sequence) {
             (None, _) => 0,
             (Some(_), Some(s)) if (1..=64).contains(&s.max_frames) => s.max_frames,
@@ -185,6 +200,7 @@ impl Manifest {
             dim: self.dim,
             floorplan_size: self.floorplan.size,
             floorplan_tokens: self.floorplan.tokens,
+            floorplan_dim,
             image_size: self.image.size,
             image_tokens: self.image.tokens,
             heatmap_size: self.heatmap.size,
@@ -256,6 +272,22 @@ pub(crate) mod tests {
         let spec = m.spec(Path::new("b")).unwrap();
         assert!(!spec.has_aggregator());
         assert_eq!(m.stage_files(Path::new("b")).len(), 3);
+    }
+
+    #[test]
+    fn floorplan_tokens_may_be_wider_than_dim() {
+        let m: Manifest = serde_json::from_str(EXAMPLE).unwrap();
+        assert_eq!(m.spec(Path::new("b")).unwrap().floorplan_dim, 96, "absent: dim");
+        let with = |key: &str, dim: usize| {
+            let mut v: serde_json::Value = serde_json::from_str(EXAMPLE).unwrap();
+            v[key]["dim"] = dim.into();
+            serde_json::from_value::<Manifest>(v).unwrap().spec(Path::new("b"))
+        };
+        assert_eq!(with("floorplan", 168).unwrap().floorplan_dim, 168);
+        let err = with("floorplan", 64).unwrap_err().to_string();
+        assert!(err.contains("floorplan.dim 64"), "{err}");
+        assert!(with("image", 168).unwrap_err().to_string().contains("image.dim"));
+        assert_eq!(with("image", 96).unwrap().dim, 96);
     }
 
     #[test]

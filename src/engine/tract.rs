@@ -78,7 +78,7 @@ impl TractEngine {
         }
         let file = |stage: &super::manifest::StageFile| dir.join(&stage.file);
         let (c, sf, si) = (spec.dim, spec.floorplan_size, spec.image_size);
-        let (kf, ki) = (spec.floorplan_tokens, spec.image_tokens);
+        let (kf, ki, cf) = (spec.floorplan_tokens, spec.image_tokens, spec.floorplan_dim);
         let stages = &manifest.stages;
         let floorplan = load_stage(
             "floorplan_encoder",
@@ -95,7 +95,7 @@ impl TractEngine {
         let fusion = load_stage(
             "fusion",
             &file(&stages.fusion),
-            &[("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, c])],
+            &[("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, cf])],
             &["heatmap", "orientation", "kappa"],
         )?;
         let aggregator = match &stages.sequence_aggregator {
@@ -237,7 +237,7 @@ impl Engine for TractEngine {
         let input = tensor(self.floorplan.name, &[1, 3, s, s], &plan.data)?;
         let out = self.floorplan.run(tvec![input])?;
         let data = floats(self.floorplan.name, &out[0])?;
-        let (k, c) = (self.spec.floorplan_tokens, self.spec.dim);
+        let (k, c) = (self.spec.floorplan_tokens, self.spec.floorplan_dim);
         expect_len(self.floorplan.name, "floorplan_tokens", data.len(), k * c)?;
         Ok(Tokens::new(k, c, data))
     }
@@ -277,13 +277,14 @@ impl Engine for TractEngine {
     fn fuse(&self, pairs: &[(&Tokens, &Tokens)]) -> Result<Vec<FusionOutput>, EngineError> {
         let name = self.fusion.name;
         let (ki, kf, c) = (self.spec.image_tokens, self.spec.floorplan_tokens, self.spec.dim);
+        let cf = self.spec.floorplan_dim;
         let h = self.spec.heatmap_size;
         pairs
             .iter()
             .map(|(image, plan)| {
                 let out = self.fusion.run(tvec![
                     tensor(name, &[1, ki, c], &image.data)?,
-                    tensor(name, &[1, kf, c], &plan.data)?
+                    tensor(name, &[1, kf, cf], &plan.data)?
                 ])?;
                 let heatmap = floats(name, &out[0])?;
                 expect_len(name, "heatmap", heatmap.len(), h * h)?;

@@ -233,7 +233,7 @@ impl App {
         let app = self.clone();
         let (k, etag) = (key.clone(), record.etag.clone());
         let loaded = blocking(move || app.registry.load_tokens(&k, &etag, &app.spec.id)).await?;
-        let fits = |t: &Tokens| t.rows == self.spec.floorplan_tokens && t.dim == self.spec.dim;
+        let fits = |t: &Tokens| t.rows == self.spec.floorplan_tokens && t.dim == self.spec.floorplan_dim;
         match loaded {
             Ok(Some(t)) if fits(&t) => {
                 self.metrics.token_loads.with_label_values(&["disk"]).inc();

@@ -80,6 +80,7 @@ impl FakeEngine {
             dim: 4,
             floorplan_size: SIZE,
             floorplan_tokens: 16,
+            floorplan_dim: 4,
             image_size: 16,
             image_tokens: 4,
             heatmap_size: SIZE,

@@ -51,8 +51,15 @@ class ModelConfig:
     geometric: bool = False
     # plan side of the geometric match: "conv" (a 1x1 head per cell) or "march" (a predicted
     # wall map marched along each direction, geo_march_cells cells of 1 cell steps)
+    # wall map marched along each direction, geo_march_cells cells of 1 cell steps),
+    # or "walls": marched rays of a separately trained wall map at walls_fine cells a side,
+    # computed in the floorplan stage (model.PlanWalls) and appended to its tokens
     geo_plan: str = "conv"
     geo_march_cells: int = 48
+    walls_fine: int = 96
+    walls_steps: int = 96  # fine cells a ray marches (96 = 48 token cells for tiny)
+    walls_width: int = 32
+    walls_sharpen: float = 3.0  # the wall logits are scaled by this before the march
     # name of the generated data (pools, room maps) this configuration trains on:
     # configurations with the same input sizes share it ("" = name)
     data: str = ""
@@ -121,7 +128,16 @@ def tiny_geo_march() -> ModelConfig:
     return replace(tiny_geo(), name="sloft-tiny-geo-march", geo_plan="march")
 
 
-CONFIGS = {"paper": paper, "tiny": tiny, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march}
+def tiny_walls() -> ModelConfig:
+    """`tiny-geo` whose plan side is PlanWalls: a wall map read off the plan
+    image by its own small network, marched in the floorplan stage."""
+    from dataclasses import replace
+
+    return replace(tiny_geo(), name="sloft-tiny-walls", geo_plan="walls")
+
+
+CONFIGS = {"paper": paper, "tiny": tiny, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
+           "tiny-walls": tiny_walls}
 
 
 def get(name: str) -> ModelConfig:

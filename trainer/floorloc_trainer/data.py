@@ -224,16 +224,19 @@ class Batcher:
     """Draws single-frame and sequence batches from a pool."""
 
     def __init__(self, pool: list[FloorSample], cfg: ModelConfig, seed: int, augment: bool = True,
-                 rooms: np.ndarray | None = None, geometry: dict | None = None):
+                 rooms: np.ndarray | None = None, geometry: dict | None = None,
+                 plan_rays: np.ndarray | None = None):
         """rooms: the pool's room maps (build_room_maps), for the auxiliary
         room-type targets; geometry: the pool's ray-cast targets
         (geometry.build_targets; needs rooms), for the geometric match's
-        depth heads. None leaves either out of the batches."""
+        depth heads; plan_rays: the pool plans' marched rays (walls.plan_rays),
+        for a tiny-walls model. None leaves any of them out of the batches."""
         if rooms is not None and cfg.room_classes != OUTSIDE + 1:
             raise ValueError(f"room maps have {OUTSIDE + 1} classes, the model {cfg.room_classes}")
         if geometry is not None and rooms is None:
             raise ValueError("geometry targets are masked by the room maps: pass both")
         self.pool, self.cfg, self.augment, self.rooms, self.geometry = pool, cfg, augment, rooms, geometry
+        self.plan_rays = plan_rays
         self.rng = np.random.default_rng(seed)
 
     def batch(self, plans: int, frames_per_plan: int, seq_len: int = 1) -> dict:
@@ -303,6 +306,9 @@ class Batcher:
             if "plan_wall" in geo:  # the wall map a marched plan side predicts, moved like the plan
                 walls = torch.from_numpy(np.stack([geo["plan_wall"][i] for i in idx])).float()[:, None]
                 out["plan_wall"] = warp_plans(walls, thetas, mode="nearest")[:, 0].round().long().flatten(1)
+        if self.plan_rays is not None:  # moved like the plan, as the ray-cast targets are
+            rays = torch.from_numpy(self.plan_rays[idx].astype(np.float32))
+            out["plan_rays"] = rotate_directions(warp_plans(rays, thetas, mode="nearest"), thetas)
         return out | {
             "plans": warp_plans(torch.from_numpy(np.stack(plan_t)), thetas),
             "plan_of": plan_of,

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from . import config as configs
+from .geometry import DIRS
 from .model import SLoFT, count_params
 
 FORMAT_VERSION = 1
@@ -71,9 +72,16 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def floorplan_width(cfg) -> int:
+    """Width of a floorplan token as the fusion reads it: dim, plus the
+    marched rays (log depth and P(window) per direction) of a PlanWalls model."""
+    return cfg.dim + (2 * DIRS if cfg.geometric and cfg.geo_plan == "walls" else 0)
+
+
 def stage_specs(model: SLoFT):
     cfg = model.cfg
     c, sf, si = cfg.dim, cfg.floorplan.size, cfg.image.size
+    cf = floorplan_width(cfg)
     kf, ki = cfg.floorplan.tokens, cfg.image.tokens
     batch = torch.export.Dim("batch", min=1, max=64)
     frames = torch.export.Dim("frames", min=1, max=cfg.max_frames)
@@ -84,7 +92,7 @@ def stage_specs(model: SLoFT):
                           ["image"], ["image_tokens"], {"image": {0: batch}}),
         "sequence_aggregator": (AggregatorStage(model), (torch.randn(1, 3, ki, c),),
                                 ["frame_tokens"], ["image_tokens"], {"frame_tokens": {1: frames}}),
-        "fusion": (FusionStage(model), (torch.randn(2, ki, c), torch.randn(2, kf, c)),
+        "fusion": (FusionStage(model), (torch.randn(2, ki, c), torch.randn(2, kf, cf)),
                    ["image_tokens", "floorplan_tokens"], ["heatmap", "orientation", "kappa"],
                    {"image_tokens": {0: batch}, "floorplan_tokens": {0: batch}}),
     }
@@ -126,7 +134,7 @@ def alt_args(name: str, model: SLoFT):
         "floorplan_encoder": None,
         "image_encoder": (torch.randn(1, 3, si, si),),
         "sequence_aggregator": (torch.randn(1, cfg.max_frames, ki, c),),
-        "fusion": (torch.randn(1, ki, c), torch.randn(1, kf, c)),
+        "fusion": (torch.randn(1, ki, c), torch.randn(1, kf, floorplan_width(cfg))),
     }[name]
 
 
@@ -152,7 +160,8 @@ def manifest_for(model: SLoFT, stages: dict, meta: dict, evaluation: dict | None
                        "heatmap position head, von Mises orientation head, sequence aggregator.",
         "dim": cfg.dim,
         "floorplan": {"size": cfg.floorplan.size, "patch": cfg.floorplan.patch,
-                      "grid": cfg.floorplan.grid, "tokens": cfg.floorplan.tokens},
+                      "grid": cfg.floorplan.grid, "tokens": cfg.floorplan.tokens}
+                     | ({"dim": floorplan_width(cfg)} if floorplan_width(cfg) != cfg.dim else {}),
         "image": {"size": cfg.image.size, "patch": cfg.image.patch,
                   "grid": cfg.image.grid, "tokens": cfg.image.tokens},
         "preprocess": {"color": "rgb", "scale": 255.0, "mean": list(cfg.mean), "std": list(cfg.std),

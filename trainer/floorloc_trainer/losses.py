@@ -92,13 +92,16 @@ def geometry_losses(extra: dict, batch: dict) -> dict:
     """The geometric match's heads against the ray-cast targets
     (geometry.py): log depths by smooth L1, window hits by binary
     cross-entropy, plan cells only inside rooms."""
-    k = extra["plan_depth"].shape[1]
-    target = batch["plan_geo"]  # [P, 2k, g, g]
-    inside = batch["plan_inside"].reshape(target.shape[0], 1, *target.shape[2:])
-    denom = (inside.sum() * k).clamp(min=1.0)
-    pd = (F.smooth_l1_loss(extra["plan_depth"], target[:, :k], reduction="none") * inside).sum() / denom
-    pw = (F.binary_cross_entropy_with_logits(extra["plan_window"], target[:, k:], reduction="none")
-          * inside).sum() / denom
+    plan = {}
+    if "plan_depth" in extra:  # a plan side trained with the rest (not PlanWalls, trained on its own)
+        k = extra["plan_depth"].shape[1]
+        target = batch["plan_geo"]  # [P, 2k, g, g]
+        inside = batch["plan_inside"].reshape(target.shape[0], 1, *target.shape[2:])
+        denom = (inside.sum() * k).clamp(min=1.0)
+        plan["plan_depth"] = (F.smooth_l1_loss(extra["plan_depth"], target[:, :k], reduction="none")
+                              * inside).sum() / denom
+        plan["plan_window"] = (F.binary_cross_entropy_with_logits(extra["plan_window"], target[:, k:],
+                                                                  reduction="none") * inside).sum() / denom
     v = extra["view_depth"].shape[1]
     view = batch["view_geo"]
     march = {}
@@ -109,9 +112,7 @@ def geometry_losses(extra: dict, batch: dict) -> dict:
         march["plan_wall"] = F.binary_cross_entropy_with_logits(logits[:, 0], wall)
         march["plan_wall_window"] = (F.binary_cross_entropy_with_logits(
             logits[:, 1], (target == 2).float(), reduction="none") * wall).sum() / wall.sum().clamp(min=1.0)
-    return march | {
-        "plan_depth": pd,
-        "plan_window": pw,
+    return march | plan | {
         "scale": F.mse_loss(extra["log_scale"][:, 0], batch["log_cells_per_m"]),
         "view_depth": F.smooth_l1_loss(extra["view_depth"], view[:, :v]),
         "view_window": F.binary_cross_entropy_with_logits(extra["view_window"], view[:, v:]),
@@ -162,7 +163,7 @@ def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, 
     if "img_room" in extra and "plan_rooms" in batch:
         terms["plan_room"] = F.cross_entropy(extra["plan_room"].flatten(0, 1), batch["plan_rooms"].flatten())
         terms["img_room"] = F.cross_entropy(extra["img_room"], batch["frame_room"])
-    if "view_geo" in batch and "plan_depth" in extra:
+    if "view_geo" in batch and "view_depth" in extra:
         terms |= geometry_losses(extra, batch)
     sw = smooth_weight(step, total_steps, w["smooth"])
     loss = sum((sw if name == "smooth" else w[name]) * v for name, v in terms.items())

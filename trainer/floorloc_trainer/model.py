@@ -229,6 +229,118 @@ def make_encoder(cfg: EncoderConfig, context: bool) -> nn.Module:
     raise ValueError(f"unknown encoder kind {cfg.kind!r}")
 
 
+class PlanWalls(nn.Module):
+    """The plan side of the geometric match, read off the floorplan image:
+    a small fully convolutional net predicts per cell of a fine grid
+    (`walls_fine` cells a side, 2 per token cell for tiny) whether a wall
+    passes through it and whether that wall is a window; each token cell's
+    rays then march through that map.
+
+    The march, per token cell and direction (`DIRS`, plan yaw convention): the
+    ray passes fine step m with probability T_m = prod_{i<=m} (1 - wall_i),
+    cells outside the plan count as walls, so
+
+        E[distance] = f/2 + sum_m T_m   (fine cells, f per token cell; reported in
+                                          token cells, as a log)
+        P(window)   = sum_m (T_{m-1} - T_m) window_m.
+
+    Token cell centres sit on fine-cell corners, so the fine cell a ray is in
+    after t steps is the centre's plus (floor(t cos), floor(-t sin)): one
+    offset per direction and step, the same for every cell. The march is
+    one Gather per direction into the padded map (indices computed in the
+    graph from [steps] offsets and [cells] bases: no large constants).
+
+    Trained on its own against the world's wall cells (floorloc_trainer.walls)
+    and frozen: the rest of the model trains on its marched output,
+    precomputed per training plan, and at run time it is part of the
+    floorplan stage, computed once per building."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        g, fine = cfg.floorplan.grid, cfg.walls_fine
+        if fine % g or cfg.floorplan.size % fine:
+            raise ValueError("walls_fine must be a multiple of the token grid and divide the floorplan size")
+        stride = cfg.floorplan.size // fine
+        if stride not in (1, 2, 4):
+            raise ValueError("the wall map's stride must be 1, 2 or 4 plan pixels")
+        w = cfg.walls_width
+        layers: list[nn.Module] = [conv_bn(3, w // 2)]
+        cin = w // 2
+        for _ in range(int(math.log2(stride))):
+            layers.append(conv_bn(cin, w, stride=2))
+            cin = w
+        for d in (1, 2, 4):
+            layers.append(nn.Sequential(nn.Conv2d(cin, w, 3, 1, d, dilation=d, bias=False), nn.BatchNorm2d(w),
+                                        nn.ReLU(inplace=True)))
+            cin = w
+        layers.append(nn.Conv2d(cin, 2, 1))
+        self.net = nn.Sequential(*layers)
+        self.g, self.fine, self.f = g, fine, fine // g
+        self.steps = cfg.walls_steps
+        self.sharpen = cfg.walls_sharpen
+        if DIRS % 4:
+            raise ValueError("the march gathers 4 directions at a time")
+        theta = torch.arange(DIRS, dtype=torch.float64) * (2 * math.pi / DIRS)
+        cos, sin = torch.cos(theta), -torch.sin(theta)  # plan y points down
+        cos = torch.where(cos.abs() < 1e-9, 0.0, cos)
+        sin = torch.where(sin.abs() < 1e-9, 0.0, sin)
+        t = torch.arange(1, self.steps + 1, dtype=torch.float64)
+        pad = self.steps + 1
+        side = fine + 2 * pad
+        dx = torch.floor(t[None] * cos[:, None]).long()  # [k, steps]
+        dy = torch.floor(t[None] * sin[:, None]).long()
+        self.pad, self.side = pad, side
+        self.register_buffer("ray_offsets", (dy * side + dx), persistent=False)  # [k, steps]
+        c = torch.arange(g) * self.f + self.f // 2 + pad  # fine index of the cell right/below each centre
+        base = (c[:, None] * side + c[None, :]).reshape(-1)  # [g*g]
+        self.register_buffer("ray_bases", base, persistent=False)
+
+    def logits(self, plan: torch.Tensor) -> torch.Tensor:
+        """[B, 2, fine, fine]: wall logit, window-if-wall logit."""
+        return self.net(plan)
+
+    def forward(self, plan: torch.Tensor) -> torch.Tensor:
+        """[B, g*g, 2*DIRS]: per token cell, the log expected distance (token
+        cells) to the first wall along each direction, then P(it is a window)."""
+        b = plan.shape[0]
+        lo = self.logits(plan)
+        # sharpened: a soft wall (p ~ 0.6) lets a fraction of every ray through it, and
+        # lengthens the marched distance; logits x 3 gave ranks as good as the true map's
+        wall = torch.sigmoid(self.sharpen * lo[:, 0]) * 0.999
+        window = torch.sigmoid(lo[:, 1])
+        edge = math.log(1e-3)
+        p = self.pad
+        log_pass = F.pad(torch.log1p(-wall), (p, p, p, p), value=edge).reshape(b, -1)
+        win = F.pad(window, (p, p, p, p), value=0.0).reshape(b, -1)
+        depth, p_win = [], []
+        group = 4  # directions per Gather: its indices [4, steps, g*g] are computed when the
+        # stage runs (above the exporter's constant-folding size, so they are no constant in the file)
+        for k0 in range(0, DIRS, group):
+            idx = (self.ray_offsets[k0:k0 + group, :, None] + self.ray_bases[None, None, :]).reshape(-1)
+            d = idx.numel() // (self.steps * self.g * self.g)
+            taps = torch.index_select(log_pass, 1, idx).reshape(b, d, self.steps, -1)  # ONNX Gather
+            passed = torch.exp(torch.cumsum(taps, dim=2))  # T_m
+            before = torch.cat([torch.ones_like(passed[:, :, :1]), passed[:, :, :-1]], dim=2)
+            hit_win = torch.index_select(win, 1, idx).reshape(b, d, self.steps, -1)
+            depth.append((0.5 * self.f + passed.sum(dim=2)) * (1.0 / self.f))  # [b, d, g*g]
+            p_win.append(((before - passed) * hit_win).sum(dim=2))
+        rays = torch.cat([torch.log(torch.cat(depth, dim=1)), torch.cat(p_win, dim=1)], dim=1)
+        return rays.transpose(1, 2)  # [b, g*g, 2k]
+
+
+class FloorplanWithWalls(nn.Module):
+    """The floorplan stage of a model with PlanWalls: the encoder's tokens
+    with the marched rays appended, [B, g*g, dim + 2*DIRS]."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.tokens = make_encoder(cfg.floorplan, context=True)
+        self.walls = PlanWalls(cfg)
+
+    def forward(self, plan: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.tokens(plan), self.walls(plan)], dim=2)
+
+
 class DecoderLayer(nn.Module):
     """Pre-LN decoder layer: the query attends to image tokens, then to
     floorplan tokens, then an FFN."""
@@ -294,6 +406,7 @@ class Fusion(nn.Module):
         super().__init__()
         c, ch = cfg.dim, cfg.head_channels
         self.grid = cfg.floorplan.grid
+        self.dim = cfg.dim
         self.r = cfg.floorplan.patch
         self.bins = cfg.yaw_bins
         self.query = nn.Parameter(torch.randn(1, 1, c) * 0.02)
@@ -339,11 +452,12 @@ class Fusion(nn.Module):
         v = len(VIEW_OFFSETS)
         gi = cfg.image.grid
         self.march = cfg.geo_plan == "march"
-        if cfg.geo_plan not in ("conv", "march"):
-            raise ValueError(f"geo_plan must be 'conv' or 'march', not {cfg.geo_plan!r}")
+        if cfg.geo_plan not in ("conv", "march", "walls"):
+            raise ValueError(f"geo_plan must be 'conv', 'march' or 'walls', not {cfg.geo_plan!r}")
+        self.walls = cfg.geo_plan == "walls"  # the plan rays come with the floorplan tokens
         if self.march:
             self._init_march(cfg)
-        else:
+        elif not self.walls:
             self.geo_plan = nn.Conv2d(c, 2 * k, 1)
         self.geo_scale = nn.Linear(c, 1)
         # per image column, its tokens top to bottom (where the wall meets the
@@ -352,7 +466,7 @@ class Fusion(nn.Module):
         self.geo_view = nn.Sequential(nn.Linear(cfg.geo_column * gi, cfg.geo_hidden), nn.GELU(),
                                       nn.Linear(cfg.geo_hidden, 2 * v))
         self.geo_weight = nn.Parameter(torch.tensor([0.5, 0.5]))  # softplus -> per-ray cost weights
-        if not self.march:
+        if not (self.march or self.walls):
             nn.init.constant_(self.geo_plan.bias[:k], math.log(8.0))
             nn.init.constant_(self.geo_plan.bias[k:], -2.0)
         nn.init.constant_(self.geo_scale.bias, math.log(3.0))
@@ -413,6 +527,9 @@ class Fusion(nn.Module):
         each is used by `repeat` consecutive rows of img."""
         n = img.shape[0]
         g, r, k = self.grid, self.r, self.bins
+        rays = None
+        if self.geometric and self.walls:  # [tokens | marched rays] (model.FloorplanWithWalls)
+            plan, rays = plan[:, :, :self.dim], plan[:, :, self.dim:]
         p, _, c = plan.shape
         q = self.query.expand(n, -1, -1)
         for layer in self.layers:
@@ -433,7 +550,7 @@ class Fusion(nn.Module):
         sem = torch.log(same.transpose(1, 2).reshape(n, 1, g, g) + 1e-4)
         geo_out = {}
         if self.geometric:
-            geo, geo_out = self.geometric_match(img, plan, plan_grid, repeat)
+            geo, geo_out = self.geometric_match(img, plan, plan_grid, repeat, rays)
             scores = scores + geo
         match = torch.logsumexp(scores, dim=1, keepdim=True)  # [n, 1, g, g]
         x = self.blocks(torch.cat([x, scores, match, sem], dim=1))
@@ -455,7 +572,7 @@ class Fusion(nn.Module):
                                               "plan_room": plan_room} | geo_out
         return heat, orientation, kappa
 
-    def geometric_match(self, img, plan, plan_grid, repeat: int):
+    def geometric_match(self, img, plan, plan_grid, repeat: int, rays=None):
         """Does the view's depth profile fit each floorplan cell and yaw bin?
 
         Plan side (per floorplan, from its tokens): for every cell and ray
@@ -476,11 +593,16 @@ class Fusion(nn.Module):
         p, _, g, _ = plan_grid.shape
         k, v = self.bins, len(VIEW_OFFSETS)
         march = {}
-        if self.march:
+        if self.walls:  # rays [p, g*g, 2k]: log depth, P(window)
+            r = rays.transpose(1, 2).reshape(p, 2 * k, g, g)
+            plan_depth, plan_win_p = r[:, :k], r[:, k:]
+        elif self.march:
             plan_depth, plan_window, march["plan_wall"] = self._march(plan_grid)
+            plan_win_p = torch.sigmoid(plan_window)
         else:
             gp = self.geo_plan(plan_grid)  # [p, 2k, g, g]
             plan_depth, plan_window = gp[:, :k], gp[:, k:]
+            plan_win_p = torch.sigmoid(plan_window)
         log_scale = self.geo_scale(mean_rows(plan))  # [p, 1]
         gi = int(math.isqrt(img.shape[1]))
         # image columns in order: tokens [n, rows, cols, c] -> per column its rows' tokens
@@ -490,10 +612,12 @@ class Fusion(nn.Module):
         view_cells = (view_depth.reshape(p, repeat, v) + log_scale[:, :, None])  # [p, repeat, v]
         view_win = torch.sigmoid(view_window).reshape(p, repeat, v)
         wd, ww = F.softplus(self.geo_weight).unbind(0)
-        geo = -(wd * self._sq_dist(plan_depth, view_cells) + ww * self._sq_dist(torch.sigmoid(plan_window), view_win))
+        geo = -(wd * self._sq_dist(plan_depth, view_cells) + ww * self._sq_dist(plan_win_p, view_win))
         geo = geo.reshape(n, k, g, g)
-        return geo, {"plan_depth": plan_depth, "plan_window": plan_window, "log_scale": log_scale,
-                     "view_depth": view_depth, "view_window": view_window} | march
+        out = {"log_scale": log_scale, "view_depth": view_depth, "view_window": view_window} | march
+        if not self.walls:  # a plan side learned with the rest: supervised by the ray casts
+            out |= {"plan_depth": plan_depth, "plan_window": plan_window}
+        return geo, out
 
     def _sq_dist(self, plan_rays: torch.Tensor, view_rays: torch.Tensor) -> torch.Tensor:
         """sum_o (plan[j + o, cell] - view[o])^2 for plan_rays [p, k, g, g] and
@@ -559,7 +683,8 @@ class SLoFT(nn.Module):
         if cfg.floorplan.dim != cfg.dim or cfg.image.dim != cfg.dim:
             raise ValueError("encoder dims must equal the fusion dim")
         self.cfg = cfg
-        self.floorplan_encoder = make_encoder(cfg.floorplan, context=True)
+        self.floorplan_encoder = FloorplanWithWalls(cfg) if cfg.geometric and cfg.geo_plan == "walls" \
+            else make_encoder(cfg.floorplan, context=True)
         self.image_encoder = make_encoder(cfg.image, context=False)
         self.aggregator = SequenceAggregator(cfg)
         self.fusion = Fusion(cfg)

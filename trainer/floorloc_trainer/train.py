@@ -37,7 +37,11 @@ def forward(model: SLoFT, batch: dict, device) -> dict:
     plans = batch["plans"].to(device)
     frames = batch["frames"].to(device)
     b, m = frames.shape[:2]
-    plan_tok = model.floorplan_encoder(plans)
+    if "plan_rays" in batch:  # tiny-walls: the frozen wall net's rays, precomputed per plan and moved alike
+        rays = batch["plan_rays"].to(device)
+        plan_tok = torch.cat([model.floorplan_encoder.tokens(plans), rays.flatten(2).transpose(1, 2)], dim=2)
+    else:
+        plan_tok = model.floorplan_encoder(plans)
     img_tok = model.image_encoder(frames.reshape(b * m, *frames.shape[2:]))
     img_tok = img_tok.reshape(b, m, *img_tok.shape[1:])
     img = model.aggregator(img_tok) if batch.get("sequence") else img_tok[:, -1]
@@ -102,6 +106,32 @@ def quick_val(model: SLoFT, pool, cfg, device, seed: int = 1) -> dict:
             "median_xy_m": float(np.median(e)), "median_yaw_deg": float(np.median(y))}
 
 
+def prepare_walls(model: SLoFT, args, train_pool, val_pool, cfg, cache, out: Path):
+    """tiny-walls: load or train the wall net (floorloc_trainer.walls) into
+    the model's floorplan stage, and march it on every training plan.
+    Returns (rays float16 [F, 2k, g, g], meta)."""
+    from .walls import evaluate_walls, load_or_build_walls, plan_rays, train_walls, wall_targets
+
+    t0 = time.time()
+    net = model.floorplan_encoder.walls
+    path = Path(args.walls) if args.walls else out / "walls.pt"
+    if path.exists():
+        net.load_state_dict(torch.load(path, map_location="cpu"))
+        print(f"wall net loaded from {path}")
+    else:
+        targets = load_or_build_walls("train", args.floors, train_pool, cfg, cache)
+        net.requires_grad_(True)
+        train_walls(net, train_pool, targets, args.wall_steps, args.seed)
+        net.requires_grad_(False)
+        torch.save(net.state_dict(), path)
+        val = evaluate_walls(net, val_pool, wall_targets(val_pool, "val", cfg, progress=False))
+        print(f"wall net trained in {time.time() - t0:.0f}s, saved to {path}; val {val}")
+    net.eval()
+    rays = plan_rays(net, train_pool)
+    print(f"wall net ready, training plans marched, in {time.time() - t0:.0f}s")
+    return rays, {"seconds": time.time() - t0}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="tiny", choices=sorted(configs.CONFIGS))
@@ -127,6 +157,9 @@ def main(argv=None):
                     help="torch CPU threads (0 = all cores; 1 leaves a core to the rest of the machine)")
     ap.add_argument("--cache", default=".cache", help="folder for generated data pools ('' = none)")
     ap.add_argument("--resume", help="checkpoint to resume from")
+    ap.add_argument("--walls", help="tiny-walls: a trained wall net (floorloc_trainer.walls) instead of "
+                                    "training one first (saved as <out>/walls.pt)")
+    ap.add_argument("--wall-steps", type=int, default=600, help="tiny-walls: steps of the wall net's training")
     args = ap.parse_args(argv)
 
     from tqdm import tqdm
@@ -154,11 +187,18 @@ def main(argv=None):
     print(f"pools ready in {gen_s:.0f}s: {len(train_pool)} train floors, {len(val_pool)} val floors")
 
     model = SLoFT(cfg).to(device)
-    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "pos" not in n]
-    no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "pos" not in n)]
+    if cfg.geometric and cfg.geo_plan == "walls":
+        model.floorplan_encoder.walls.requires_grad_(False)  # trained on its own, first (prepare_walls)
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    decay = [p for n, p in named if p.ndim >= 2 and "pos" not in n]
+    no_decay = [p for n, p in named if not (p.ndim >= 2 and "pos" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.99))
-    batcher = Batcher(train_pool, cfg, seed=args.seed, rooms=rooms, geometry=geometry)
+    rays = None
+    if cfg.geometric and cfg.geo_plan == "walls":
+        rays, wall_meta = prepare_walls(model, args, train_pool, val_pool, cfg, cache, out)
+        gen_s += wall_meta["seconds"]
+    batcher = Batcher(train_pool, cfg, seed=args.seed, rooms=rooms, geometry=geometry, plan_rays=rays)
     start, elapsed_before = 0, 0.0
     if args.resume:
         state = torch.load(args.resume, map_location=device, weights_only=False)

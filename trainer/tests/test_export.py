@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import onnxruntime as ort
+import pytest
 import torch
 
 from floorloc_trainer import config
@@ -12,9 +13,12 @@ from floorloc_trainer.export import export_bundle, sha256
 from floorloc_trainer.model import SLoFT
 
 
-def test_tiny_bundle_round_trip(tmp_path):
+@pytest.mark.parametrize("name", ["tiny", "tiny-walls"])
+def test_tiny_bundle_round_trip(tmp_path, name):
+    """tiny-walls: the floorplan stage marches a wall map and appends the
+    rays to its tokens (manifest floorplan.dim = dim + 72)."""
     torch.manual_seed(0)
-    model = SLoFT(config.tiny())
+    model = SLoFT(config.get(name))
     for p in model.aggregator.parameters():  # make the aggregator do something
         torch.nn.init.normal_(p, std=0.02)
     model.eval()
@@ -27,11 +31,15 @@ def test_tiny_bundle_round_trip(tmp_path):
         assert sha256(tmp_path / st["file"]) == st["sha256"]
     on_disk = json.loads((tmp_path / "manifest.json").read_text())
     assert on_disk["floorplan"]["tokens"] == cfg.floorplan.tokens and on_disk["dim"] == cfg.dim
+    width = cfg.dim + (72 if name == "tiny-walls" else 0)
+    assert on_disk["floorplan"].get("dim", cfg.dim) == width
 
     sess = {n: ort.InferenceSession(str(tmp_path / f"{n}.onnx")) for n in manifest["stages"]}
     fp = np.random.default_rng(1).normal(size=(1, 3, cfg.floorplan.size, cfg.floorplan.size)).astype(np.float32)
     (fpt,) = sess["floorplan_encoder"].run(None, {"floorplan": fp})
-    assert fpt.shape == (1, cfg.floorplan.tokens, cfg.dim)
+    assert fpt.shape == (1, cfg.floorplan.tokens, width)
+    with torch.no_grad():
+        assert np.abs(fpt - model.floorplan_encoder(torch.from_numpy(fp)).numpy()).max() < 1e-4
     for n in (1, 3):
         img = np.random.default_rng(n).normal(size=(n, 3, cfg.image.size, cfg.image.size)).astype(np.float32)
         (it,) = sess["image_encoder"].run(None, {"image": img})

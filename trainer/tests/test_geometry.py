@@ -157,3 +157,31 @@ def test_marching_the_true_wall_map_measures_the_ray_cast_distances():
     agree = ((win_logit[0].numpy() > 0) == want_win)[:, inside].mean()
     print("window flag agreement", float(agree))
     assert agree > 0.9, agree
+
+
+def test_plan_walls_march_the_true_wall_map_to_the_ray_cast_distances():
+    """PlanWalls (the floorplan stage of tiny-walls), handed the true fine
+    wall map of a real floor in place of its network's logits, marches it to
+    the fine ray casts' distances and window flags, in the layout the fusion
+    reads: [1, cells, log depth per direction | P(window) per direction]."""
+    from floorloc_trainer.model import PlanWalls
+    from floorloc_trainer.walls import wall_targets
+
+    cfg = config.get("tiny-walls")
+    net = PlanWalls(cfg).eval()
+    fs = data.make_floor_sample(world.split_seeds("val", 2)[0], "val", cfg, walks=1, frames=2)
+    fine = torch.from_numpy(wall_targets([fs], "val", cfg, progress=False)[0].astype(np.float32))
+    net.logits = lambda _plan: torch.stack([(fine > 0).float() * 40 - 20, (fine == 2).float() * 40 - 20])[None]
+    with torch.no_grad():
+        rays = net(torch.zeros(1, 3, cfg.floorplan.size, cfg.floorplan.size))
+    g, k = cfg.floorplan.grid, geometry.DIRS
+    assert rays.shape == (1, g * g, 2 * k)
+    depth = rays[0, :, :k].T.reshape(k, g, g).numpy()
+    p_win = rays[0, :, k:].T.reshape(k, g, g).numpy()
+    t = geometry.floor_targets(fs.seed, "val", cfg, fs.xy, fs.yaw)
+    err = np.abs(depth - t["plan_depth"].astype(np.float32))
+    print("marched vs cast: median abs log error", float(np.median(err)))
+    assert np.median(err) < 0.1, np.median(err)
+    agree = ((p_win > 0.5) == t["plan_window"]).mean()
+    print("window flag agreement", float(agree))
+    assert agree > 0.95, agree

@@ -7,6 +7,7 @@ fn spec(size: usize) -> ModelSpec {
         dim: 4,
         floorplan_size: size,
         floorplan_tokens: 4,
+        floorplan_dim: 4,
         image_size: 8,
         image_tokens: 4,
         heatmap_size: size,
