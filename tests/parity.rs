@@ -15,8 +15,13 @@ use floorloc::engine::tract::TractEngine;
 use floorloc::engine::{Engine, Preprocessed, Tokens};
 use serde_json::Value;
 
+/// The shipped bundle, or another one with fixtures (`FLOORLOC_PARITY_BUNDLE`,
+/// e.g. an experiment's export checked before it is shipped).
 fn bundle() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny")
+    match std::env::var_os("FLOORLOC_PARITY_BUNDLE") {
+        Some(dir) => PathBuf::from(dir),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny"),
+    }
 }
 
 fn engine() -> Arc<TractEngine> {

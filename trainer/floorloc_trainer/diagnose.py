@@ -14,7 +14,8 @@ input). The inputs:
   the march of a trained wall net (`--walls`, model.PlanWalls) with its
   logits as they are and sharpened, or the checkpoint's own plan head;
 - view side and scale: the ray casts or the checkpoint's heads;
-- room type in view: the truth or the checkpoint's image classifier.
+- room type in view: the truth or the checkpoint's image classifier; the
+  room type of every cell: the truth or the checkpoint's plan classifier.
 """
 from __future__ import annotations
 
@@ -84,6 +85,7 @@ def run(config: str, checkpoint: str, walls: str | None, floors: int) -> dict:
                 sides["the checkpoint's plan head"] = (out["plan_depth"][0].numpy(),
                                                        torch.sigmoid(out["plan_window"][0]).numpy())
         pred_room = out["img_room"].argmax(1).numpy()
+        pred_cells = out["plan_room"][0].argmax(1).reshape(g, g).numpy()  # the room type read off the plan
         cell_room = room_map(fs.seed, "val", cfg)[r // 2::r, r // 2::r]
         inside = fs.valid[r // 2::r, r // 2::r] & (cell_room != OUTSIDE)
         true_scale = t["log_cells_per_m"]
@@ -91,15 +93,17 @@ def run(config: str, checkpoint: str, walls: str | None, floors: int) -> dict:
         for f in range(n):
             xy = fs.xy[0, f]
             true_room = cell_room[min(int(xy[1] // r), g - 1), min(int(xy[0] // r), g - 1)]
+            pv = (out["view_depth"][f].numpy() + float(out["log_scale"][0, 0]),
+                  torch.sigmoid(out["view_window"][f]).numpy())
             views = {"true": (t["view_depth"][0, f] + true_scale, t["view_window"][0, f].astype(np.float32),
-                              true_room),
-                     "predicted": (out["view_depth"][f].numpy() + float(out["log_scale"][0, 0]),
-                                   torch.sigmoid(out["view_window"][f]).numpy(), pred_room[f])}
+                              true_room, cell_room),
+                     "predicted": (*pv, pred_room[f], cell_room),
+                     "predicted, and the plan's room types too": (*pv, pred_room[f], pred_cells)}
             for side, (pd, pw) in sides.items():
-                for view, (vd, vw, room) in views.items():
+                for view, (vd, vw, room, cells) in views.items():
                     cost = ((pd[idx] - vd[None, :, None, None]) ** 2).sum(1) \
                         + ((pw[idx] - vw[None, :, None, None]) ** 2).sum(1)
-                    ok = inside & (cell_room == room)
+                    ok = inside & (cells == room)
                     ok = ok if ok.any() else inside
                     best = np.where(ok, -cost.min(0), -np.inf)
                     i, j = np.unravel_index(int(np.argmax(best)), best.shape)
