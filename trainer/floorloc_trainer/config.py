@@ -65,6 +65,11 @@ class ModelConfig:
     data: str = ""
 
     @property
+    def plan_walls(self) -> bool:
+        """The floorplan stage marches a wall net (model.PlanWalls) and appends its rays."""
+        return self.geometric and self.geo_plan == "walls"
+
+    @property
     def data_name(self) -> str:
         return self.data or self.name
     geo_hidden: int = 128  # hidden width of the view-side depth head

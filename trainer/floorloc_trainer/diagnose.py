@@ -35,17 +35,9 @@ from .model import PlanWalls
 def march_with(net: PlanWalls, plan: np.ndarray, logits: torch.Tensor | None, sharpen: float):
     """(log depth, P(window)) [DIRS, g, g] marched by net from its own logits
     (or the given ones), the wall logit scaled by sharpen."""
-    saved = net.sharpen
-    net.sharpen = sharpen
-    if logits is not None:
-        net.logits = lambda _plan: logits
-    try:
-        with torch.no_grad():
-            rays = net(torch.from_numpy(plan)[None])[0]
-    finally:
-        net.sharpen = saved
-        if logits is not None:
-            del net.logits
+    with torch.no_grad():
+        lo = net.logits(torch.from_numpy(plan)[None]) if logits is None else logits
+        rays = net.march(lo, sharpen)[0]
     g = net.g
     r = rays.T.reshape(2 * DIRS, g, g).numpy()
     return r[:DIRS], r[DIRS:]

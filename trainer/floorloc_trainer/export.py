@@ -75,7 +75,7 @@ def sha256(path: Path) -> str:
 def floorplan_width(cfg) -> int:
     """Width of a floorplan token as the fusion reads it: dim, plus the
     marched rays (log depth and P(window) per direction) of a PlanWalls model."""
-    return cfg.dim + (2 * DIRS if cfg.geometric and cfg.geo_plan == "walls" else 0)
+    return cfg.dim + (2 * DIRS if cfg.plan_walls else 0)
 
 
 def stage_specs(model: SLoFT):

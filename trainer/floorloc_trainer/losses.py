@@ -88,6 +88,16 @@ def smooth_weight(step: int, total: int, w0: float) -> float:
     return w0 * max(0.0, 1.0 - step / half)
 
 
+def wall_losses(logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(wall BCE over all cells, window BCE over the wall cells) for wall
+    map logits [B, 2, ...] against targets [B, ...] (0 free, 1 wall, 2 window)."""
+    wall = (target > 0).float()
+    l_wall = F.binary_cross_entropy_with_logits(logits[:, 0], wall)
+    l_win = (F.binary_cross_entropy_with_logits(logits[:, 1], (target == 2).float(), reduction="none")
+             * wall).sum() / wall.sum().clamp(min=1.0)
+    return l_wall, l_win
+
+
 def geometry_losses(extra: dict, batch: dict) -> dict:
     """The geometric match's heads against the ray-cast targets
     (geometry.py): log depths by smooth L1, window hits by binary
@@ -107,11 +117,7 @@ def geometry_losses(extra: dict, batch: dict) -> dict:
     march = {}
     if "plan_wall" in extra and "plan_wall" in batch:
         # the marched plan side's wall map: wall or not everywhere, window or not where a wall is
-        logits, target = extra["plan_wall"], batch["plan_wall"]
-        wall = (target > 0).float()
-        march["plan_wall"] = F.binary_cross_entropy_with_logits(logits[:, 0], wall)
-        march["plan_wall_window"] = (F.binary_cross_entropy_with_logits(
-            logits[:, 1], (target == 2).float(), reduction="none") * wall).sum() / wall.sum().clamp(min=1.0)
+        march["plan_wall"], march["plan_wall_window"] = wall_losses(extra["plan_wall"], batch["plan_wall"])
     return march | plan | {
         "scale": F.mse_loss(extra["log_scale"][:, 0], batch["log_cells_per_m"]),
         "view_depth": F.smooth_l1_loss(extra["view_depth"], view[:, :v]),

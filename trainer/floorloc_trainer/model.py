@@ -302,11 +302,16 @@ class PlanWalls(nn.Module):
     def forward(self, plan: torch.Tensor) -> torch.Tensor:
         """[B, g*g, 2*DIRS]: per token cell, the log expected distance (token
         cells) to the first wall along each direction, then P(it is a window)."""
-        b = plan.shape[0]
-        lo = self.logits(plan)
+        return self.march(self.logits(plan))
+
+    def march(self, lo: torch.Tensor, sharpen: float | None = None) -> torch.Tensor:
+        """The rays ([B, g*g, 2*DIRS], as forward) of wall map logits lo
+        [B, 2, fine, fine], the wall logit scaled by sharpen (default walls_sharpen)."""
+        b = lo.shape[0]
+        sharpen = self.sharpen if sharpen is None else sharpen
         # sharpened: a soft wall (p ~ 0.6) lets a fraction of every ray through it, and
         # lengthens the marched distance; logits x 3 gave ranks as good as the true map's
-        wall = torch.sigmoid(self.sharpen * lo[:, 0]) * 0.999
+        wall = torch.sigmoid(sharpen * lo[:, 0]) * 0.999
         window = torch.sigmoid(lo[:, 1])
         edge = math.log(1e-3)
         p = self.pad
@@ -683,7 +688,7 @@ class SLoFT(nn.Module):
         if cfg.floorplan.dim != cfg.dim or cfg.image.dim != cfg.dim:
             raise ValueError("encoder dims must equal the fusion dim")
         self.cfg = cfg
-        self.floorplan_encoder = FloorplanWithWalls(cfg) if cfg.geometric and cfg.geo_plan == "walls" \
+        self.floorplan_encoder = FloorplanWithWalls(cfg) if cfg.plan_walls \
             else make_encoder(cfg.floorplan, context=True)
         self.image_encoder = make_encoder(cfg.image, context=False)
         self.aggregator = SequenceAggregator(cfg)

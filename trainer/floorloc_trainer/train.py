@@ -187,7 +187,7 @@ def main(argv=None):
     print(f"pools ready in {gen_s:.0f}s: {len(train_pool)} train floors, {len(val_pool)} val floors")
 
     model = SLoFT(cfg).to(device)
-    if cfg.geometric and cfg.geo_plan == "walls":
+    if cfg.plan_walls:
         model.floorplan_encoder.walls.requires_grad_(False)  # trained on its own, first (prepare_walls)
     named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     decay = [p for n, p in named if p.ndim >= 2 and "pos" not in n]
@@ -195,7 +195,7 @@ def main(argv=None):
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.99))
     rays = None
-    if cfg.geometric and cfg.geo_plan == "walls":
+    if cfg.plan_walls:
         rays, wall_meta = prepare_walls(model, args, train_pool, val_pool, cfg, cache, out)
         gen_s += wall_meta["seconds"]
     batcher = Batcher(train_pool, cfg, seed=args.seed, rooms=rooms, geometry=geometry, plan_rays=rays)

@@ -19,11 +19,11 @@ import time
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from . import config as configs
 from .config import ModelConfig
-from .geometry import WINDOW_HIT, plan_wall_targets, wall_mask
+from .geometry import plan_wall_targets, wall_mask
+from .losses import wall_losses
 from .model import PlanWalls
 
 
@@ -42,16 +42,6 @@ def wall_targets(pool, split: str, cfg: ModelConfig, progress: bool = True) -> n
         floor, plan, _ = _floor_and_plan(fs.seed, split, cfg)
         out.append(plan_wall_targets(wall_mask(floor, plan, cfg.floorplan.size), cfg.walls_fine))
     return np.stack(out)
-
-
-def wall_losses(logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(wall BCE over all cells, window BCE over the wall cells) for logits
-    [B, 2, s, s] against targets [B, s, s] (0 / 1 / WINDOW_HIT)."""
-    wall = (target > 0).float()
-    l_wall = F.binary_cross_entropy_with_logits(logits[:, 0], wall)
-    l_win = (F.binary_cross_entropy_with_logits(logits[:, 1], (target == WINDOW_HIT).float(), reduction="none")
-             * wall).sum() / wall.sum().clamp(min=1.0)
-    return l_wall, l_win
 
 
 def train_walls(net: PlanWalls, pool, targets: np.ndarray, steps: int, seed: int, batch: int = 16,
