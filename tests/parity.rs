@@ -165,3 +165,38 @@ fn our_preprocessing_of_the_fixture_files_is_close_to_pytorch() {
         assert!(d < 0.04 && mean < 0.005, "frame {i}: diff max {d} mean {mean}");
     }
 }
+
+/// One plan per frame count (engine::tract): every count from 1 to the
+/// manifest's maximum runs, the past frames' order does not matter (they
+/// carry no order embedding, only the last frame is marked), and a count
+/// outside the range is an error that says the range.
+#[test]
+fn the_aggregator_takes_every_frame_count_up_to_its_maximum() {
+    let fx = Fixtures::load();
+    let engine = engine();
+    let spec = engine.spec().clone();
+    let (k, c) = (spec.image_tokens, spec.dim);
+    let (shape, data) = fx.tensor("image_tokens");
+    let n = shape[0];
+    let tokens: Vec<Tokens> =
+        (0..spec.max_frames).map(|i| Tokens::new(k, c, chunk(&data, i % n, n))).collect();
+    let refs: Vec<&Tokens> = tokens.iter().collect();
+    for m in 1..=spec.max_frames {
+        let out = engine.aggregate(&refs[..m]).unwrap();
+        assert_eq!(out.data.len(), k * c, "{m} frames");
+        assert!(out.data.iter().all(|v| v.is_finite()), "{m} frames");
+        if m >= 3 {
+            let mut swapped = refs[..m].to_vec();
+            swapped.swap(0, 1);
+            let again = engine.aggregate(&swapped).unwrap();
+            let d = max_abs_diff(&out.data, &again.data);
+            assert!(d < 1e-4, "{m} frames: past frames swapped changed the tokens by {d}");
+        }
+    }
+    let mut too_many = refs.clone();
+    too_many.push(refs[0]);
+    for frames in [&refs[..0], &too_many[..]] {
+        let err = engine.aggregate(frames).unwrap_err().to_string();
+        assert!(err.contains(&format!("takes 1 to {} frames", spec.max_frames)), "{err}");
+    }
+}

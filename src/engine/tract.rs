@@ -65,7 +65,8 @@ pub struct TractEngine {
     spec: ModelSpec,
     floorplan: Stage,
     image: Stage,
-    aggregator: Option<Stage>,
+    /// plan i aggregates i + 1 frames
+    aggregator: Option<Vec<Stage>>,
     fusion: Stage,
 }
 
@@ -100,7 +101,7 @@ impl TractEngine {
         )?;
         let aggregator = match &stages.sequence_aggregator {
             None => None,
-            Some(f) => Some(load_symbolic_aggregator(&file(f), ki, c)?),
+            Some(f) => Some(load_aggregator(&file(f), spec.max_frames, ki, c)?),
         };
         Ok(TractEngine { spec, floorplan, image, aggregator, fusion })
     }
@@ -111,7 +112,8 @@ impl TractEngine {
     /// frames per second at high concurrency for latency at low.
     pub fn with_intra_op_threads(mut self, threads: usize) -> Self {
         let executor = if threads > 1 { Executor::multithread_with_name(threads, "floorloc-mm") } else { Executor::SingleThread };
-        for stage in [&mut self.floorplan, &mut self.image, &mut self.fusion].into_iter().chain(self.aggregator.as_mut()) {
+        let aggregator = self.aggregator.iter_mut().flatten();
+        for stage in [&mut self.floorplan, &mut self.image, &mut self.fusion].into_iter().chain(aggregator) {
             stage.executor = executor.clone();
         }
         self
@@ -176,7 +178,16 @@ fn load_stage(
     inputs: &[(&str, Vec<usize>)],
     outputs: &[&str],
 ) -> Result<Stage, EngineError> {
-    let mut model = load_model(name, path)?;
+    build_stage(name, load_model(name, path)?, inputs, outputs)
+}
+
+/// A parsed stage typed with `inputs`' shapes, optimised and made runnable.
+fn build_stage(
+    name: &'static str,
+    mut model: InferenceModel,
+    inputs: &[(&str, Vec<usize>)],
+    outputs: &[&str],
+) -> Result<Stage, EngineError> {
     let err = |e| EngineError::stage(name, e);
     let input_outlets = model.input_outlets().map_err(err)?.to_vec();
     let names: Vec<&str> = inputs.iter().map(|(n, _)| *n).collect();
@@ -196,18 +207,17 @@ fn load_stage(
     Ok(Stage::new(name, plan, outputs))
 }
 
-/// The aggregator takes 1..max frames: one plan with a symbolic frame count.
-fn load_symbolic_aggregator(path: &Path, ki: usize, c: usize) -> Result<Stage, EngineError> {
+/// The aggregator takes 1..=max_frames frames: one plan per frame count,
+/// each optimised for its concrete shape. One plan with a symbolic count
+/// ran the tiny aggregator over 7 frames in 7.1 ms, the plan for 7 in about
+/// 4 (tract packs and tiles its matrix products only where it knows the
+/// sizes). The plans hold their own copies of the aggregator's weights.
+fn load_aggregator(path: &Path, max_frames: usize, ki: usize, c: usize) -> Result<Vec<Stage>, EngineError> {
     let name = "sequence_aggregator";
-    let err = |e| EngineError::stage(name, e);
-    let mut model = load_model(name, path)?;
-    let frames = model.symbols.sym("M");
-    let shape: TVec<TDim> = tvec![1.to_dim(), frames.into(), ki.to_dim(), c.to_dim()];
-    model.set_input_fact(0, f32::fact(shape).into()).map_err(err)?;
-    let outlets = model.output_outlets().map_err(err)?.to_vec();
-    let outputs = positions(name, &model, &outlets, &["image_tokens"])?;
-    let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
-    Ok(Stage::new(name, plan, outputs))
+    let model = load_model(name, path)?;
+    (1..=max_frames)
+        .map(|m| build_stage(name, model.clone(), &[("frame_tokens", vec![1, m, ki, c])], &["image_tokens"]))
+        .collect()
 }
 
 fn tensor(name: &'static str, shape: &[usize], data: &[f32]) -> Result<TValue, EngineError> {
@@ -258,9 +268,13 @@ impl Engine for TractEngine {
     }
 
     fn aggregate(&self, frames: &[&Tokens]) -> Result<Tokens, EngineError> {
-        let stage = self.aggregator.as_ref().ok_or(EngineError::Stage {
+        let plans = self.aggregator.as_ref().ok_or(EngineError::Stage {
             stage: "sequence_aggregator",
             reason: "this bundle has no sequence aggregator".into(),
+        })?;
+        let stage = frames.len().checked_sub(1).and_then(|i| plans.get(i)).ok_or_else(|| EngineError::Stage {
+            stage: "sequence_aggregator",
+            reason: format!("takes 1 to {} frames, got {}", plans.len(), frames.len()),
         })?;
         let (k, c) = (self.spec.image_tokens, self.spec.dim);
         let mut data = Vec::with_capacity(frames.len() * k * c);

@@ -11,6 +11,7 @@ written.
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import json
 import time
@@ -23,7 +24,7 @@ from torch import nn
 
 from . import config as configs
 from .geometry import DIRS
-from .model import SLoFT, count_params
+from .model import SLoFT, SelfBlock, count_params
 
 FORMAT_VERSION = 1
 
@@ -198,15 +199,26 @@ def main(argv=None):
                   version=args.version, check=not args.skip_check, seed=args.seed)
 
 
+def export_form(model: SLoFT) -> SLoFT:
+    """A copy of the model as it is exported: the same function, written
+    for the engine that runs it (SelfBlock.fold_norms)."""
+    m = copy.deepcopy(model)
+    for block in m.modules():
+        if isinstance(block, SelfBlock):
+            block.fold_norms()
+    return m
+
+
 def export_bundle(model: SLoFT, out: Path, meta: dict, evaluation: dict | None = None, fixtures: bool = False,
                   version: str = "0.1.0", check: bool = True, seed: int = 0) -> dict:
     """Writes the stage files, optional fixtures and manifest.json; returns the manifest."""
     out.mkdir(parents=True, exist_ok=True)
     stages = {}
-    for name, (module, ex, inputs, outputs, dyn) in stage_specs(model).items():
+    reference = stage_specs(model)  # onnxruntime is checked against the model as trained
+    for name, (module, ex, inputs, outputs, dyn) in stage_specs(export_form(model)).items():
         t = time.time()
         path = export_stage(name, module, ex, inputs, outputs, dyn, out)
-        diff = check_onnxruntime(path, module, ex, inputs, alt_args(name, model)) if check else None
+        diff = check_onnxruntime(path, reference[name][0], ex, inputs, alt_args(name, model)) if check else None
         stages[name] = {"file": path.name, "sha256": sha256(path), "inputs": inputs, "outputs": outputs,
                         "onnxruntime_max_abs_diff": diff}
         print(f"{name}: {path.stat().st_size / 1e6:.1f} MB, exported in {time.time() - t:.1f}s, "

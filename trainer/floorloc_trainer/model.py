@@ -14,15 +14,45 @@ from .config import EncoderConfig, ModelConfig
 from .geometry import DIRS, VIEW_OFFSETS
 
 
-def softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
+def softmax(x: torch.Tensor, dim: int, cap: int | None = None) -> torch.Tensor:
     """softmax written as exp(x - max) / sum. The same function as
     torch.softmax, but it exports as elementwise ops and reductions: tract's
     Softmax op pays a fixed cost per row, which made the many short rows of
     this model (per-cell yaw bins, sub-cell pixels, room types, attention
     over a few frames) cost tens of milliseconds. (exp(x - logsumexp(x))
-    is the same function too, but computes every exp twice.)"""
-    e = torch.exp(x - x.amax(dim=dim, keepdim=True))
-    return e / e.sum(dim=dim, keepdim=True)
+    is the same function too, but computes every exp twice.) `cap`: an upper
+    bound on the length of `dim` where the exported length is symbolic (the
+    frames of a sequence)."""
+    if dim not in (-1, x.dim() - 1):
+        x = x.transpose(dim, -1)
+        return softmax(x, -1, cap).transpose(dim, -1)
+    e = torch.exp(x - row_max(x, cap))
+    return e / e.sum(dim=-1, keepdim=True)
+
+
+def row_max(x: torch.Tensor, cap: int | None = None) -> torch.Tensor:
+    """x.amax(dim=-1, keepdim=True). Exported, it is a MaxPool over the last
+    axis: tract's ReduceMax costs about half a microsecond per row (1.3 ms
+    for 2,304 rows of 10 room types), its MaxPool a few nanoseconds per
+    element. A symbolic length (at most `cap`) is padded with -inf to cap
+    first, so the pool's window is static. Rows longer than 64 are pooled
+    in two passes. The value is the same either way (a max is exact)."""
+    if not torch.compiler.is_exporting():
+        return x.amax(dim=-1, keepdim=True)
+    lead, n = x.shape[:-1], x.shape[-1]
+    if not isinstance(n, int):
+        if cap is None:
+            raise ValueError("row_max over a symbolic length needs its cap")
+        pad = torch.full((*lead, cap), -math.inf, dtype=x.dtype)
+        x, n = torch.cat([x, pad], dim=-1)[..., :cap], cap
+    # pooled as [N, C, L]: the leading axes as they are where there are two
+    # (a reshape of a matmul's output into other rows costs a copy in tract)
+    y = x if x.dim() == 3 else x.reshape(-1, x.shape[-2] if x.dim() > 1 else 1, n)
+    first = next((k for k in range(int(math.isqrt(n)), 1, -1) if n % k == 0), 1) if n > 64 else 1
+    if first > 1:
+        y = F.max_pool1d(y, first)
+        n //= first
+    return F.max_pool1d(y, n).reshape(*lead, 1)
 
 
 def mean_rows(x: torch.Tensor) -> torch.Tensor:
@@ -65,7 +95,8 @@ class Attention(nn.Module):
         y = torch.matmul(self.drop(att), v).transpose(1, 2).reshape(b, lq, c)
         return self.out(y)
 
-    def forward_folded(self, x: torch.Tensor, memory: torch.Tensor, group: int = 1) -> torch.Tensor:
+    def forward_folded(self, x: torch.Tensor, memory: torch.Tensor, group: int = 1,
+                       cap: int | None = None) -> torch.Tensor:
         """The same attention for a few queries over many memory tokens, with
         the key and value projections moved to the query side:
 
@@ -78,7 +109,8 @@ class Attention(nn.Module):
         O(L c^2): the fusion stage never re-projects the floorplan tokens.
 
         x [B*group, lq, c] against memory [B, L, c]: `group` consecutive
-        query rows share one memory (the training path's shared floorplans).
+        query rows share one memory (the training path's shared floorplans);
+        `cap` bounds a symbolic L (softmax).
         """
         n, lq, c = x.shape
         b = memory.shape[0]
@@ -88,7 +120,7 @@ class Attention(nn.Module):
         q = self.q(x).reshape(n * lq, h, d).transpose(0, 1)  # [h, rows, d]
         qk = torch.matmul(q, self.k.weight.reshape(h, d, c))  # [h, rows, c]
         qk = qk.transpose(0, 1).reshape(b, group * lq * h, c)
-        att = softmax(torch.matmul(qk, memory.transpose(1, 2)) * (1.0 / math.sqrt(d)), dim=-1)
+        att = softmax(torch.matmul(qk, memory.transpose(1, 2)) * (1.0 / math.sqrt(d)), dim=-1, cap=cap)
         pooled = torch.matmul(self.drop(att), memory).reshape(n * lq, h, c).transpose(0, 1)  # [h, rows, c]
         y = torch.matmul(pooled, self.v.weight.reshape(h, d, c).transpose(1, 2))  # [h, rows, d]
         return self.out(y.transpose(0, 1).reshape(n, lq, c) + self.v.bias)
@@ -130,11 +162,25 @@ class SelfBlock(nn.Module):
         m = self.mlp(self.ln2(x))
         return x + self.drop(m * self.ls2 if self.ls2 is not None else m)
 
-    def forward_query(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    @torch.no_grad()
+    def fold_norms(self) -> None:
+        """For export: each LayerNorm's scale and shift moved into the linear
+        layers it feeds (LN(x) W^T + b = n(x) (W diag g)^T + (b + W s), n(x)
+        the normalised x), and the LayerNorms left without them. The same
+        function; tract then does not apply a broadcast scale and shift to
+        every token (0.75 ms of the aggregator's 7.7 over seven frames)."""
+        for name, linears in (("ln1", (self.attn.q, self.attn.k, self.attn.v)), ("ln2", (self.mlp.fc1,))):
+            ln = getattr(self, name)
+            for lin in linears:
+                lin.bias += lin.weight @ ln.bias
+                lin.weight *= ln.weight
+            setattr(self, name, nn.LayerNorm(ln.normalized_shape, eps=ln.eps, elementwise_affine=False))
+
+    def forward_query(self, x: torch.Tensor, memory: torch.Tensor, cap: int | None = None) -> torch.Tensor:
         """The block for the rows x only, attending over memory (which holds
         x's rows among others): the rows of memory that are not queried
         are never projected (Attention.forward_folded)."""
-        a = self.attn.forward_folded(self.ln1(x), self.ln1(memory))
+        a = self.attn.forward_folded(self.ln1(x), self.ln1(memory), cap=cap)
         x = x + self.drop(a * self.ls1 if self.ls1 is not None else a)
         m = self.mlp(self.ln2(x))
         return x + self.drop(m * self.ls2 if self.ls2 is not None else m)
@@ -540,8 +586,10 @@ class Fusion(nn.Module):
         for layer in self.layers:
             q = layer(q, img, plan, repeat)
         q = self.ln_out(q)[:, 0]  # [n, c]
-        plan_grid = plan.transpose(1, 2).reshape(p, c, g, g)
-        x = self.plan_in(plan_grid)
+        # the 1x1 conv on the token grid, applied to the tokens before they are
+        # laid out as a grid (the transpose then moves head_channels, not dim)
+        x = F.linear(plan, self.plan_in.weight[:, :, 0, 0], self.plan_in.bias)
+        x = x.transpose(1, 2).reshape(p, -1, g, g)
         gamma, beta = self.film(q).chunk(2, dim=1)
         x = x[:, None].expand(p, repeat, *x.shape[1:]).reshape(n, *x.shape[1:])
         x = x * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
@@ -555,6 +603,7 @@ class Fusion(nn.Module):
         sem = torch.log(same.transpose(1, 2).reshape(n, 1, g, g) + 1e-4)
         geo_out = {}
         if self.geometric:
+            plan_grid = plan.transpose(1, 2).reshape(p, c, g, g)
             geo, geo_out = self.geometric_match(img, plan, plan_grid, repeat, rays)
             scores = scores + geo
         match = torch.logsumexp(scores, dim=1, keepdim=True)  # [n, 1, g, g]
@@ -567,10 +616,11 @@ class Fusion(nn.Module):
         yaw_logits = (scores + self.yaw_refine(x)).reshape(n, k, g * g).transpose(1, 2)  # [n, g*g, k]
         mean_dir = torch.matmul(softmax(yaw_logits, dim=2), self.bin_dirs)  # [n, g*g, 2]
         d_cell = torch.tanh(mean_dir + self.dir_refine(x).reshape(n, 2, g * g).transpose(1, 2))
-        d = (w * d_cell).sum(dim=1)  # [n, 2]
+        w_rows = w.transpose(1, 2)  # [n, 1, g*g]: sums over cells as matmuls (see mean_rows)
+        d = torch.matmul(w_rows, d_cell)[:, 0]  # [n, 2]
         orientation = d / torch.sqrt((d * d).sum(dim=1, keepdim=True) + 1e-8)
         k_cell = self.kappa_head(x).reshape(n, g * g)
-        kappa = torch.sigmoid((w[:, :, 0] * k_cell).sum(dim=1, keepdim=True))
+        kappa = torch.sigmoid(torch.matmul(w_rows, k_cell[:, :, None])[:, 0])
         if per_cell:
             return heat, orientation, kappa, {"d": d, "d_cell": d_cell, "k_cell": k_cell, "yaw_logits": yaw_logits,
                                               "cell": cell, "match": match, "img_room": img_room,
@@ -664,6 +714,7 @@ class SequenceAggregator(nn.Module):
         super().__init__()
         c = cfg.dim
         self.target = nn.Parameter(torch.zeros(1, 1, 1, c))
+        self.max_frames = cfg.max_frames
         self.spatial = nn.ModuleList(
             SelfBlock(c, cfg.aggregator_heads, cfg.aggregator_mlp_ratio, cfg.dropout, zero_out=True)
             for _ in range(cfg.aggregator_layers))
@@ -677,7 +728,7 @@ class SequenceAggregator(nn.Module):
         last = frames[:, -1] + self.target[:, 0]  # [b, k, c]
         for sp, tp in zip(self.spatial, self.temporal):
             seq = torch.cat([past, last[:, None]], dim=1).transpose(1, 2).reshape(b * k, m, c)
-            last = tp.forward_query(last.reshape(b * k, 1, c), seq).reshape(b, k, c)
+            last = tp.forward_query(last.reshape(b * k, 1, c), seq, cap=self.max_frames).reshape(b, k, c)
             last = sp(last)
         return last
 

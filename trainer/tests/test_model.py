@@ -91,6 +91,51 @@ def test_folded_attention_equals_standard_attention():
     assert torch.allclose(ref, got, atol=1e-5)
 
 
+def test_layer_norms_folded_into_their_linears_leave_the_block_unchanged():
+    """SelfBlock.fold_norms (the exported form): the same outputs, spatial
+    and query-only, with trained-looking scales and shifts."""
+    import copy
+
+    from floorloc_trainer.model import SelfBlock
+
+    torch.manual_seed(0)
+    block = SelfBlock(96, 4, 2.0).eval()
+    for p in block.parameters():
+        torch.nn.init.normal_(p, mean=0.5, std=0.5)
+    folded = copy.deepcopy(block)
+    folded.fold_norms()
+    assert not folded.ln1.elementwise_affine and not folded.ln2.elementwise_affine
+    x, mem = torch.randn(2, 256, 96), torch.randn(512, 7, 96)
+    with torch.no_grad():
+        assert torch.allclose(block(x), folded(x), rtol=1e-4, atol=1e-4)
+        q = mem[:, -1:]
+        assert torch.allclose(block.forward_query(q, mem), folded.forward_query(q, mem), rtol=1e-4, atol=1e-4)
+
+
+def test_row_max_as_exported_is_the_row_max(tmp_path):
+    """model.row_max exports as MaxPool (one or two passes, a symbolic length
+    padded to its cap); onnxruntime gives the max of every row."""
+    import numpy as np
+    import onnxruntime as ort
+
+    from floorloc_trainer.model import row_max
+
+    class Max(torch.nn.Module):
+        def forward(self, x, y, z):
+            return row_max(x), row_max(y), row_max(z, cap=7)
+
+    args = (torch.randn(3, 40, 10), torch.randn(4, 256, 256), torch.randn(2, 5, 3))
+    frames = torch.export.Dim("frames", min=1, max=7)
+    path = tmp_path / "max.onnx"
+    torch.onnx.export(Max(), args, path, dynamo=True, opset_version=18, input_names=["x", "y", "z"],
+                      dynamic_shapes={"x": None, "y": None, "z": {2: frames}})
+    sess = ort.InferenceSession(str(path))
+    for z in (args[2], torch.randn(2, 5, 1) - 100.0, torch.randn(2, 5, 7)):
+        feed = {"x": args[0].numpy(), "y": args[1].numpy(), "z": z.numpy()}
+        for got, t in zip(sess.run(None, feed), (args[0], args[1], z)):
+            assert np.array_equal(got, t.amax(dim=-1, keepdim=True).numpy())
+
+
 def test_heatmap_softmax_factorises_into_cell_and_sub_cell():
     cfg = config.tiny()
     m = SLoFT(cfg).eval()
