@@ -65,8 +65,7 @@ pub struct TractEngine {
     spec: ModelSpec,
     floorplan: Stage,
     image: Stage,
-    /// plan i aggregates i + 1 frames
-    aggregator: Option<Vec<Stage>>,
+    aggregator: Option<Aggregator>,
     fusion: Stage,
 }
 
@@ -101,7 +100,7 @@ impl TractEngine {
         )?;
         let aggregator = match &stages.sequence_aggregator {
             None => None,
-            Some(f) => Some(load_aggregator(&file(f), spec.max_frames, ki, c)?),
+            Some(f) => Some(Aggregator::load(&file(f), spec.max_frames, ki, c)?),
         };
         Ok(TractEngine { spec, floorplan, image, aggregator, fusion })
     }
@@ -112,7 +111,7 @@ impl TractEngine {
     /// frames per second at high concurrency for latency at low.
     pub fn with_intra_op_threads(mut self, threads: usize) -> Self {
         let executor = if threads > 1 { Executor::multithread_with_name(threads, "floorloc-mm") } else { Executor::SingleThread };
-        let aggregator = self.aggregator.iter_mut().flatten();
+        let aggregator = self.aggregator.iter_mut().flat_map(|a| a.plans.iter_mut());
         for stage in [&mut self.floorplan, &mut self.image, &mut self.fusion].into_iter().chain(aggregator) {
             stage.executor = executor.clone();
         }
@@ -207,17 +206,58 @@ fn build_stage(
     Ok(Stage::new(name, plan, outputs))
 }
 
-/// The aggregator takes 1..=max_frames frames: one plan per frame count,
-/// each optimised for its concrete shape. One plan with a symbolic count
-/// ran the tiny aggregator over 7 frames in 7.1 ms, the plan for 7 in about
-/// 4 (tract packs and tiles its matrix products only where it knows the
-/// sizes). The plans hold their own copies of the aggregator's weights.
-fn load_aggregator(path: &Path, max_frames: usize, ki: usize, c: usize) -> Result<Vec<Stage>, EngineError> {
-    let name = "sequence_aggregator";
-    let model = load_model(name, path)?;
-    (1..=max_frames)
-        .map(|m| build_stage(name, model.clone(), &[("frame_tokens", vec![1, m, ki, c])], &["image_tokens"]))
-        .collect()
+/// Aggregator files up to this size get one plan per frame count.
+const PER_COUNT_PLANS_MAX_BYTES: u64 = 16 << 20;
+
+/// The aggregator takes 1..=max_frames frames. A small one gets one plan per
+/// frame count, each optimised for its concrete shape: one plan with a
+/// symbolic count ran the tiny aggregator over 7 frames in 7.1 ms, the plan
+/// for 7 in 4.6 (tract packs and tiles its matrix products only where it
+/// knows the sizes). Those plans hold their own copies of the weights, so a
+/// large aggregator (the paper size: 38.6 MB, +175 MiB for seven plans and
+/// no faster, its matrix products being large anyway) keeps one symbolic plan.
+struct Aggregator {
+    /// one plan (symbolic frame count), or plan i for i + 1 frames
+    plans: Vec<Stage>,
+    max_frames: usize,
+}
+
+impl Aggregator {
+    fn load(path: &Path, max_frames: usize, ki: usize, c: usize) -> Result<Self, EngineError> {
+        Self::load_with(path, max_frames, ki, c, PER_COUNT_PLANS_MAX_BYTES)
+    }
+
+    fn load_with(path: &Path, max_frames: usize, ki: usize, c: usize, per_count_max: u64) -> Result<Self, EngineError> {
+        let name = "sequence_aggregator";
+        let err = |e| EngineError::stage(name, e);
+        let model = load_model(name, path)?;
+        let size = std::fs::metadata(path).map_err(|e| EngineError::stage(name, e))?.len();
+        let plans = if size <= per_count_max {
+            (1..=max_frames)
+                .map(|m| build_stage(name, model.clone(), &[("frame_tokens", vec![1, m, ki, c])], &["image_tokens"]))
+                .collect::<Result<_, _>>()?
+        } else {
+            let mut model = model;
+            let frames = model.symbols.sym("M");
+            let shape: TVec<TDim> = tvec![1.to_dim(), frames.into(), ki.to_dim(), c.to_dim()];
+            model.set_input_fact(0, f32::fact(shape).into()).map_err(err)?;
+            let outlets = model.output_outlets().map_err(err)?.to_vec();
+            let outputs = positions(name, &model, &outlets, &["image_tokens"])?;
+            let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
+            vec![Stage::new(name, plan, outputs)]
+        };
+        Ok(Aggregator { plans, max_frames })
+    }
+
+    fn plan(&self, frames: usize) -> Result<&Stage, EngineError> {
+        if !(1..=self.max_frames).contains(&frames) {
+            return Err(EngineError::Stage {
+                stage: "sequence_aggregator",
+                reason: format!("takes 1 to {} frames, got {frames}", self.max_frames),
+            });
+        }
+        Ok(if self.plans.len() == self.max_frames { &self.plans[frames - 1] } else { &self.plans[0] })
+    }
 }
 
 fn tensor(name: &'static str, shape: &[usize], data: &[f32]) -> Result<TValue, EngineError> {
@@ -268,14 +308,14 @@ impl Engine for TractEngine {
     }
 
     fn aggregate(&self, frames: &[&Tokens]) -> Result<Tokens, EngineError> {
-        let plans = self.aggregator.as_ref().ok_or(EngineError::Stage {
-            stage: "sequence_aggregator",
-            reason: "this bundle has no sequence aggregator".into(),
-        })?;
-        let stage = frames.len().checked_sub(1).and_then(|i| plans.get(i)).ok_or_else(|| EngineError::Stage {
-            stage: "sequence_aggregator",
-            reason: format!("takes 1 to {} frames, got {}", plans.len(), frames.len()),
-        })?;
+        let stage = self
+            .aggregator
+            .as_ref()
+            .ok_or(EngineError::Stage {
+                stage: "sequence_aggregator",
+                reason: "this bundle has no sequence aggregator".into(),
+            })?
+            .plan(frames.len())?;
         let (k, c) = (self.spec.image_tokens, self.spec.dim);
         let mut data = Vec::with_capacity(frames.len() * k * c);
         for f in frames {
@@ -314,5 +354,35 @@ impl Engine for TractEngine {
                 })
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(agg: &Aggregator, frames: usize, ki: usize, c: usize) -> Vec<f32> {
+        let data: Vec<f32> = (0..frames * ki * c).map(|i| ((i * 7919) % 2003) as f32 / 1001.5 - 1.0).collect();
+        let input = tensor("sequence_aggregator", &[1, frames, ki, c], &data).unwrap();
+        floats("sequence_aggregator", &agg.plan(frames).unwrap().run(tvec![input]).unwrap()[0]).unwrap()
+    }
+
+    /// The per-count plans of a small aggregator and the one symbolic plan
+    /// kept for a large one compute the same tokens, for every frame count.
+    #[test]
+    fn per_count_plans_equal_the_symbolic_plan() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny");
+        let spec = Manifest::load(&dir).unwrap().spec(&dir).unwrap();
+        let path = dir.join("sequence_aggregator.onnx");
+        let (m, ki, c) = (spec.max_frames, spec.image_tokens, spec.dim);
+        let per_count = Aggregator::load_with(&path, m, ki, c, u64::MAX).unwrap();
+        let symbolic = Aggregator::load_with(&path, m, ki, c, 0).unwrap();
+        assert_eq!((per_count.plans.len(), symbolic.plans.len()), (m, 1));
+        for frames in [1, 2, m] {
+            let (a, b) = (run(&per_count, frames, ki, c), run(&symbolic, frames, ki, c));
+            let d = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+            assert!(d < 1e-4, "{frames} frames: max abs diff {d}");
+        }
+        assert!(symbolic.plan(m + 1).is_err() && per_count.plan(0).is_err());
     }
 }

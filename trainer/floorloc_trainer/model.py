@@ -31,18 +31,21 @@ def softmax(x: torch.Tensor, dim: int, cap: int | None = None) -> torch.Tensor:
 
 
 def row_max(x: torch.Tensor, cap: int | None = None) -> torch.Tensor:
-    """x.amax(dim=-1, keepdim=True). Exported, it is a MaxPool over the last
-    axis: tract's ReduceMax costs about half a microsecond per row (1.3 ms
-    for 2,304 rows of 10 room types), its MaxPool a few nanoseconds per
-    element. A symbolic length (at most `cap`) is padded with -inf to cap
-    first, so the pool's window is static. Rows longer than 64 are pooled
-    in two passes. The value is the same either way (a max is exact)."""
-    if not torch.compiler.is_exporting():
+    """x.amax(dim=-1, keepdim=True). Exported, short rows (up to 256) take
+    their maximum by MaxPool over the last axis: tract's ReduceMax costs
+    about 0.35 us per row whatever its length (1.3 ms for the 2,304 rows of
+    10 room types, where its MaxPool takes 0.014 ms), while over long rows
+    (a ViT's 1,374 keys) it beats a pool with a long window. A symbolic
+    length (at most `cap`) is padded with -inf to cap first, so the pool's
+    window is static; rows longer than 64 are pooled in two passes. The
+    value is the same either way (a max is exact)."""
+    n = x.shape[-1]
+    if not torch.compiler.is_exporting() or (isinstance(n, int) and n > 256):
         return x.amax(dim=-1, keepdim=True)
-    lead, n = x.shape[:-1], x.shape[-1]
+    lead = x.shape[:-1]
     if not isinstance(n, int):
-        if cap is None:
-            raise ValueError("row_max over a symbolic length needs its cap")
+        if cap is None or cap > 256:
+            raise ValueError("row_max over a symbolic length needs a cap of at most 256")
         pad = torch.full((*lead, cap), -math.inf, dtype=x.dtype)
         x, n = torch.cat([x, pad], dim=-1)[..., :cap], cap
     # pooled as [N, C, L]: the leading axes as they are where there are two
