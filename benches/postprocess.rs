@@ -14,7 +14,8 @@ use floorloc::engine::FusionOutput;
 const BUNDLE: &str = "models/sloft-tiny";
 
 fn two_bumps(size: usize) -> Vec<f32> {
-    let bump = |x: f32, y: f32, cx: f32, cy: f32, s: f32| (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * s * s)).exp();
+    let bump =
+        |x: f32, y: f32, cx: f32, cy: f32, s: f32| (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * s * s)).exp();
     let n = size as f32;
     (0..size * size)
         .map(|i| {
@@ -27,7 +28,8 @@ fn two_bumps(size: usize) -> Vec<f32> {
 fn bench(c: &mut Criterion) {
     let dir = Path::new(BUNDLE);
     let spec = Manifest::load(dir).and_then(|m| m.spec(dir)).expect("bundle manifest");
-    let head = |heatmap| FusionOutput { heatmap, heatmap_size: spec.heatmap_size, orientation: [0.6, 0.8], kappa_raw: 0.5 };
+    let head =
+        |heatmap| FusionOutput { heatmap, heatmap_size: spec.heatmap_size, orientation: [0.6, 0.8], kappa_raw: 0.5 };
     let peaked = head(two_bumps(spec.heatmap_size));
     // A weak model's answer: mass spread over the whole plan.
     let diffuse = head((0..spec.heatmap_size.pow(2)).map(|i| ((i * 7919 % 1000) as f32) * 1e-3).collect());

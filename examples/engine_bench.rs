@@ -20,9 +20,9 @@ use std::io::{BufRead, Write};
 use std::path::PathBuf;
 use std::time::Instant;
 
+use floorloc::engine::postprocess::{postprocess, Options, PostParams};
 use floorloc::engine::preprocess::Geometry;
 use floorloc::engine::tract::TractEngine;
-use floorloc::engine::postprocess::{postprocess, Options, PostParams};
 use floorloc::engine::{Engine, FusionOutput, Preprocessed, Tokens};
 
 /// Uniform values in [-1, 1) from a fixed xorshift, so every run times the
@@ -57,7 +57,11 @@ impl Inputs {
             geometry: Geometry::new(size as u32, size as u32, size),
         };
         let frames = spec.max_frames.max(1);
-        let plan_tokens = Tokens::new(spec.floorplan_tokens, spec.floorplan_dim, noise(spec.floorplan_tokens * spec.floorplan_dim, 3));
+        let plan_tokens = Tokens::new(
+            spec.floorplan_tokens,
+            spec.floorplan_dim,
+            noise(spec.floorplan_tokens * spec.floorplan_dim, 3),
+        );
         let frame_tokens: Vec<Tokens> = (0..frames)
             .map(|i| Tokens::new(spec.image_tokens, spec.dim, noise(spec.image_tokens * spec.dim, 4 + i as u64)))
             .collect();

@@ -6,5 +6,10 @@ cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
 echo "== trainer (pytest)"
 (cd trainer && ../.venv/bin/python -m pytest -q)
-echo "== service (cargo test)"
+echo "== service (cargo fmt --check, cargo test)"
+if cargo fmt --version >/dev/null 2>&1; then
+  cargo fmt --check
+else
+  echo "rustfmt is not installed (rustup component add rustfmt): formatting not checked"
+fi
 cargo test --workspace --locked

@@ -192,7 +192,11 @@ impl Config {
         if !(1..=256).contains(&self.max_batch) {
             return fail("--max-batch must be 1..=256");
         }
-        if self.max_floorplan_mib == 0 || self.max_frame_mib == 0 || self.max_floorplan_mib > 1024 || self.max_frame_mib > 1024 {
+        if self.max_floorplan_mib == 0
+            || self.max_frame_mib == 0
+            || self.max_floorplan_mib > 1024
+            || self.max_frame_mib > 1024
+        {
             return fail("--max-floorplan-mib and --max-frame-mib must be 1..=1024");
         }
         if self.max_floorplan_side == 0 || self.max_frame_side == 0 {

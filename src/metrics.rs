@@ -4,8 +4,8 @@
 //! existing dashboards work.
 
 use prometheus::{
-    exponential_buckets, Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec,
-    IntGauge, IntGaugeVec, Opts, Registry, TextEncoder,
+    exponential_buckets, Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge,
+    IntGaugeVec, Opts, Registry, TextEncoder,
 };
 
 pub struct Metrics {
@@ -96,13 +96,19 @@ impl Metrics {
                     .buckets(vec![1.0, 2.0, 4.0, 8.0, 16.0, 32.0])
             )),
             sessions_active: reg!(IntGauge::new("floorloc_sessions_active", "Open LocalizeStream streams.")),
-            cache_hits: reg!(IntCounter::new("floorloc_token_cache_hits_total", "Floorplan token lookups served from memory.")),
+            cache_hits: reg!(IntCounter::new(
+                "floorloc_token_cache_hits_total",
+                "Floorplan token lookups served from memory."
+            )),
             cache_misses: reg!(IntCounter::new(
                 "floorloc_token_cache_misses_total",
                 "Floorplan token lookups not in memory (then loaded from disk or encoded)."
             )),
             cache_bytes: reg!(IntGauge::new("floorloc_token_cache_bytes", "Bytes of floorplan tokens held in memory.")),
-            cache_entries: reg!(IntGauge::new("floorloc_token_cache_entries", "Floorplans whose tokens are in memory.")),
+            cache_entries: reg!(IntGauge::new(
+                "floorloc_token_cache_entries",
+                "Floorplans whose tokens are in memory."
+            )),
             token_loads: reg!(IntCounterVec::new(
                 Opts::new(
                     "floorloc_token_loads_total",

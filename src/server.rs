@@ -56,11 +56,7 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
     let (reporter, health) = tonic_health::server::health_reporter();
-    let names = [
-        "",
-        "floorloc.v1.FloorplanService",
-        "floorloc.v1.LocalizationService",
-    ];
+    let names = ["", "floorloc.v1.FloorplanService", "floorloc.v1.LocalizationService"];
     for name in names {
         reporter.set_service_status(name, ServingStatus::NotServing).await;
     }
@@ -77,8 +73,8 @@ pub async fn serve(
     let floorplans = FloorplanServiceServer::new(FloorplanApi { app: app.clone() })
         .max_decoding_message_size(floorplan_limit)
         .max_encoding_message_size(floorplan_limit);
-    let localization = LocalizationServiceServer::new(LocalizationApi { app: app.clone() })
-        .max_decoding_message_size(frame_limit);
+    let localization =
+        LocalizationServiceServer::new(LocalizationApi { app: app.clone() }).max_decoding_message_size(frame_limit);
     let hint = format!(
         "frames may be up to {} bytes and floorplans up to {} bytes (--max-frame-mib, --max-floorplan-mib)",
         app.limits.frame.max_bytes, app.limits.floorplan.max_bytes
@@ -152,18 +148,16 @@ async fn shutdown_pool(app: &Arc<App>) {
 
 async fn serve_metrics(listener: TcpListener, app: Arc<App>) {
     use axum::routing::get;
-    let router = axum::Router::new().route(
-        "/metrics",
-        get(move || {
-            let app = app.clone();
-            async move {
-                (
-                    [(http::header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
-                    app.metrics.render(),
-                )
-            }
-        }),
-    );
+    let router =
+        axum::Router::new().route(
+            "/metrics",
+            get(move || {
+                let app = app.clone();
+                async move {
+                    ([(http::header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], app.metrics.render())
+                }
+            }),
+        );
     if let Err(e) = axum::serve(listener, router).await {
         tracing::error!(error = %e, "metrics server stopped");
     }
@@ -186,7 +180,8 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
         crate::infer::lower_priority(niceness);
         let _ = loaded_tx.send(TractEngine::load(&model).map(|e| e.with_intra_op_threads(threads)));
     })?;
-    let engine = loaded.await.map_err(|_| ServeError::Io(std::io::Error::other("the model-loading thread panicked")))??;
+    let engine =
+        loaded.await.map_err(|_| ServeError::Io(std::io::Error::other("the model-loading thread panicked")))??;
     tracing::info!(model = %crate::engine::Engine::spec(&engine).id, load_secs = started.elapsed().as_secs_f64(), "model loaded");
     let app = App::new(&config, Arc::new(engine), Arc::new(Metrics::new()))?;
     if config.demo {
@@ -211,12 +206,15 @@ struct DemoMeta {
 /// Registers the sample floorplan as building "demo", floor "1" (default
 /// tenant) unless a floorplan already has that name.
 pub async fn register_demo(app: &Arc<App>, dir: &Path) -> Result<(), ServeError> {
-    let principal = crate::auth::Principal { tenant: crate::floorplans::DEFAULT_TENANT.into(), role: crate::auth::Role::Admin };
+    let principal =
+        crate::auth::Principal { tenant: crate::floorplans::DEFAULT_TENANT.into(), role: crate::auth::Role::Admin };
     let key = app.key(&principal, "demo", "1")?;
     if app.registry.get(&key).is_some() {
         return Ok(());
     }
-    let read = |name: &str| std::fs::read(dir.join(name)).map_err(|e| ServeError::Demo(format!("{}: {e}", dir.join(name).display())));
+    let read = |name: &str| {
+        std::fs::read(dir.join(name)).map_err(|e| ServeError::Demo(format!("{}: {e}", dir.join(name).display())))
+    };
     let image = read("floorplan.png")?;
     let meta: DemoMeta = serde_json::from_slice(&read("floorplan.json")?)
         .map_err(|e| ServeError::Demo(format!("floorplan.json: {e}")))?;

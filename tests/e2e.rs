@@ -67,7 +67,12 @@ async fn wait_serving(server: &TestServer) {
 }
 
 fn put(d: &Demo, world: Option<pb::WorldTransform>) -> pb::PutFloorplanRequest {
-    pb::PutFloorplanRequest { floorplan: fref("demo", "1"), image: d.plan.clone(), pixels_per_meter: d.ppm, world_transform: world }
+    pb::PutFloorplanRequest {
+        floorplan: fref("demo", "1"),
+        image: d.plan.clone(),
+        pixels_per_meter: d.ppm,
+        world_transform: world,
+    }
 }
 
 fn pose(r: &pb::LocalizeResponse) -> pb::Pose {
@@ -178,7 +183,11 @@ async fn register_localize_stream_and_restart_warm() {
     assert_eq!(list.floorplans.len(), 1);
     assert_eq!(list.floorplans[0].etag, f.etag);
     assert!(list.floorplans[0].world_transform.is_some());
-    let req = pb::LocalizeRequest { floorplan: fref("demo", "1"), frame: Some(pb::Frame { image: d.frames[0].clone() }), options: None };
+    let req = pb::LocalizeRequest {
+        floorplan: fref("demo", "1"),
+        frame: Some(pb::Frame { image: d.frames[0].clone() }),
+        options: None,
+    };
     let r = loc.localize(req).await.unwrap().into_inner();
     assert_eq!((pose(&r).x_px, pose(&r).y_px), (unary[0].x_px, unary[0].y_px));
     assert_eq!(r.timings.unwrap().floorplan_encode_ms, 0.0);
@@ -192,7 +201,11 @@ async fn register_localize_stream_and_restart_warm() {
     assert!(!r.created);
     assert!(r.floorplan.unwrap().world_transform.is_none());
     fp.delete_floorplan(pb::DeleteFloorplanRequest { floorplan: fref("demo", "1") }).await.unwrap();
-    let req = pb::LocalizeRequest { floorplan: fref("demo", "1"), frame: Some(pb::Frame { image: d.frames[0].clone() }), options: None };
+    let req = pb::LocalizeRequest {
+        floorplan: fref("demo", "1"),
+        frame: Some(pb::Frame { image: d.frames[0].clone() }),
+        options: None,
+    };
     assert_eq!(loc.localize(req).await.unwrap_err().code(), tonic::Code::NotFound);
     server.stop().await;
 }
@@ -213,7 +226,8 @@ async fn health_reflection_metrics_and_paging() {
         message_request: Some(MessageRequest::ListServices(String::new())),
     };
     let mut answers = reflection.server_reflection_info(tokio_stream::iter(vec![req])).await.unwrap().into_inner();
-    let Some(MessageResponse::ListServicesResponse(list)) = answers.next().await.unwrap().unwrap().message_response else {
+    let Some(MessageResponse::ListServicesResponse(list)) = answers.next().await.unwrap().unwrap().message_response
+    else {
         panic!("not a list of services");
     };
     let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();

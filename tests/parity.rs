@@ -74,7 +74,8 @@ fn chunk(data: &[f32], i: usize, n: usize) -> Vec<f32> {
 const POST: PostParams = PostParams { suppression_radius_m: 2.0, ambiguity_ratio: 0.5 };
 
 fn close_pose(got: (f64, f64, f64), want: &Value, what: &str) {
-    let (x, y, yaw) = (want["x_px"].as_f64().unwrap(), want["y_px"].as_f64().unwrap(), want["yaw_deg"].as_f64().unwrap());
+    let (x, y, yaw) =
+        (want["x_px"].as_f64().unwrap(), want["y_px"].as_f64().unwrap(), want["yaw_deg"].as_f64().unwrap());
     assert!((got.0 - x).abs() < 1e-6 && (got.1 - y).abs() < 1e-6, "{what}: position {got:?} vs ({x}, {y})");
     let dyaw = ((got.2 - yaw + 540.0) % 360.0 - 180.0).abs();
     assert!(dyaw < 0.05, "{what}: yaw {} vs {yaw}", got.2);
@@ -107,7 +108,11 @@ fn stages_match_pytorch_and_poses_decode_as_expected() {
     let mut all_tokens: Vec<Tokens> = Vec::new();
     let mut worst = [0f32; 4];
     for (i, expected) in frames.iter().enumerate() {
-        let frame = Preprocessed { size: spec.image_size, data: chunk(&images, i, n), geometry: Geometry::new(320, 240, spec.image_size) };
+        let frame = Preprocessed {
+            size: spec.image_size,
+            data: chunk(&images, i, n),
+            geometry: Geometry::new(320, 240, spec.image_size),
+        };
         let tokens = engine.encode_images(&[&frame]).unwrap().remove(0);
         worst[0] = worst[0].max(max_abs_diff(&tokens.data, &chunk(&want_tokens, i, n)));
         let out = engine.fuse(&[(&tokens, &plan_tokens)]).unwrap().remove(0);
@@ -178,8 +183,7 @@ fn the_aggregator_takes_every_frame_count_up_to_its_maximum() {
     let (k, c) = (spec.image_tokens, spec.dim);
     let (shape, data) = fx.tensor("image_tokens");
     let n = shape[0];
-    let tokens: Vec<Tokens> =
-        (0..spec.max_frames).map(|i| Tokens::new(k, c, chunk(&data, i % n, n))).collect();
+    let tokens: Vec<Tokens> = (0..spec.max_frames).map(|i| Tokens::new(k, c, chunk(&data, i % n, n))).collect();
     let refs: Vec<&Tokens> = tokens.iter().collect();
     for m in 1..=spec.max_frames {
         let out = engine.aggregate(&refs[..m]).unwrap();

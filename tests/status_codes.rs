@@ -225,7 +225,10 @@ async fn unauthenticated_and_permission_denied() {
     let err = fp.put_floorplan(body()).await.unwrap_err();
     assert_eq!(err.code(), Code::Unauthenticated);
     assert!(err.message().contains("authorization"));
-    assert_eq!(fp.put_floorplan(with("wrong-token-000000000", body())).await.unwrap_err().code(), Code::Unauthenticated);
+    assert_eq!(
+        fp.put_floorplan(with("wrong-token-000000000", body())).await.unwrap_err().code(),
+        Code::Unauthenticated
+    );
     let err = fp.put_floorplan(with("client-0123456789abcdef", body())).await.unwrap_err();
     assert_eq!(err.code(), Code::PermissionDenied);
     assert!(err.message().contains("admin"));

@@ -190,7 +190,10 @@ pub async fn run(conn: &Connection, command: ClientCommand) -> Result<()> {
         ClientCommand::GetFloorplan { name, output } => {
             let r = c
                 .floorplans
-                .get_floorplan(pb::GetFloorplanRequest { floorplan: floorplan_ref(&name), include_image: output.is_some() })
+                .get_floorplan(pb::GetFloorplanRequest {
+                    floorplan: floorplan_ref(&name),
+                    include_image: output.is_some(),
+                })
                 .await?
                 .into_inner();
             if let Some(path) = output {
@@ -245,7 +248,8 @@ async fn localize(
         None => (pb::Mode::Single, 0),
     };
     let config = pb::StreamConfig { floorplan: floorplan_ref(name), mode: mode as i32, sequence_length, options };
-    let mut messages = vec![pb::LocalizeStreamRequest { message: Some(pb::localize_stream_request::Message::Config(config)) }];
+    let mut messages =
+        vec![pb::LocalizeStreamRequest { message: Some(pb::localize_stream_request::Message::Config(config)) }];
     for f in &frames {
         let image = std::fs::read(f).with_context(|| format!("{}", f.display()))?;
         messages.push(pb::LocalizeStreamRequest {

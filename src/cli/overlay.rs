@@ -34,7 +34,14 @@ pub fn draw(plan: &[u8], pixels_per_meter: f64, answers: &[&pb::LocalizeResponse
         let (colour, t) = if last { (Rgb([220, 20, 20]), thickness * 1.5) } else { (Rgb([30, 80, 220]), thickness) };
         if last {
             if let Some(c) = &a.confidence {
-                ring(&mut img, p.x_px * zoom, p.y_px * zoom, c.radius_68_m * pixels_per_meter * zoom, t, Rgb([255, 140, 0]));
+                ring(
+                    &mut img,
+                    p.x_px * zoom,
+                    p.y_px * zoom,
+                    c.radius_68_m * pixels_per_meter * zoom,
+                    t,
+                    Rgb([255, 140, 0]),
+                );
             }
         }
         arrow(&mut img, p.x_px * zoom, p.y_px * zoom, p.yaw_deg.to_radians(), arrow_len, t, colour);

@@ -35,7 +35,9 @@ pub enum DecodeError {
     TooManyBytes { got: usize, limit: usize },
     #[error("the image is not PNG or JPEG (the only formats accepted)")]
     UnsupportedFormat,
-    #[error("the image is {width}x{height} pixels; the limit is {max_side} pixels a side and {max_pixels} pixels in all")]
+    #[error(
+        "the image is {width}x{height} pixels; the limit is {max_side} pixels a side and {max_pixels} pixels in all"
+    )]
     TooLarge { width: u32, height: u32, max_side: u32, max_pixels: u64 },
     #[error("the {format} image cannot be decoded: {reason}")]
     Corrupt { format: &'static str, reason: String },
@@ -58,25 +60,12 @@ pub fn decode(bytes: &[u8], limits: &ImageLimits) -> Result<Decoded, DecodeError
         Ok(ImageFormat::Jpeg) => (Format::Jpeg, ImageFormat::Jpeg),
         _ => return Err(DecodeError::UnsupportedFormat),
     };
-    let corrupt = |e: image::ImageError| DecodeError::Corrupt {
-        format: format.as_str(),
-        reason: e.to_string(),
-    };
+    let corrupt = |e: image::ImageError| DecodeError::Corrupt { format: format.as_str(), reason: e.to_string() };
     let reader = || ImageReader::with_format(Cursor::new(bytes), image_format);
     let (width, height) = reader().into_dimensions().map_err(corrupt)?;
     let pixels = u64::from(width) * u64::from(height);
-    if width == 0
-        || height == 0
-        || width > limits.max_side
-        || height > limits.max_side
-        || pixels > limits.max_pixels
-    {
-        return Err(DecodeError::TooLarge {
-            width,
-            height,
-            max_side: limits.max_side,
-            max_pixels: limits.max_pixels,
-        });
+    if width == 0 || height == 0 || width > limits.max_side || height > limits.max_side || pixels > limits.max_pixels {
+        return Err(DecodeError::TooLarge { width, height, max_side: limits.max_side, max_pixels: limits.max_pixels });
     }
     let mut reader = reader();
     let mut decoder_limits = image::Limits::default();
@@ -169,12 +158,12 @@ mod tests {
         bytes.extend(13u32.to_be_bytes());
         bytes.extend(&ihdr);
         bytes.extend(crc32(&ihdr).to_be_bytes());
-    // An empty IDAT and IEND, so the header parses as a whole PNG's would.
-    for chunk in [&b"IDAT"[..], &b"IEND"[..]] {
-        bytes.extend(0u32.to_be_bytes());
-        bytes.extend(chunk);
-        bytes.extend(crc32(chunk).to_be_bytes());
-    }
+        // An empty IDAT and IEND, so the header parses as a whole PNG's would.
+        for chunk in [&b"IDAT"[..], &b"IEND"[..]] {
+            bytes.extend(0u32.to_be_bytes());
+            bytes.extend(chunk);
+            bytes.extend(crc32(chunk).to_be_bytes());
+        }
         assert!(matches!(decode(&bytes, &LIMITS), Err(DecodeError::TooLarge { width: 100_000, .. })));
     }
 

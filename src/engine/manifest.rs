@@ -136,14 +136,10 @@ impl ModelSpec {
 impl Manifest {
     pub fn load(dir: &Path) -> Result<Self, EngineError> {
         let path = dir.join("manifest.json");
-        let text = std::fs::read_to_string(&path).map_err(|e| EngineError::Bundle {
-            path: path.clone(),
-            reason: format!("cannot read: {e}"),
-        })?;
-        serde_json::from_str(&text).map_err(|e| EngineError::Bundle {
-            path,
-            reason: format!("not a valid manifest: {e}"),
-        })
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| EngineError::Bundle { path: path.clone(), reason: format!("cannot read: {e}") })?;
+        serde_json::from_str(&text)
+            .map_err(|e| EngineError::Bundle { path, reason: format!("not a valid manifest: {e}") })
     }
 
     /// Checks the manifest against what this service implements.

@@ -70,9 +70,8 @@ impl Grid {
     fn new(spec: &ModelSpec, plan: &Geometry, size: usize) -> Self {
         let cell_px = spec.floorplan_size as f64 / size as f64;
         // A cell is real floorplan when its centre lies inside the resized image.
-        let valid = |extent: u32| {
-            (0..size).take_while(|i| (*i as f64 + 0.5) * cell_px < f64::from(extent)).count().max(1)
-        };
+        let valid =
+            |extent: u32| (0..size).take_while(|i| (*i as f64 + 0.5) * cell_px < f64::from(extent)).count().max(1);
         Grid {
             size,
             cell_px,

@@ -53,12 +53,8 @@ pub fn preprocess(rgb: &RgbImage, size: usize, norm: &Normalize) -> Preprocessed
 mod tests {
     use super::*;
 
-    const NORM: Normalize = Normalize {
-        scale: 255.0,
-        mean: [0.485, 0.456, 0.406],
-        std: [0.229, 0.224, 0.225],
-        pad_value: 0.0,
-    };
+    const NORM: Normalize =
+        Normalize { scale: 255.0, mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225], pad_value: 0.0 };
 
     #[test]
     fn geometry_keeps_aspect_and_rounds_like_python() {

@@ -35,9 +35,8 @@ impl Taps {
                 let center = (i as f64 + 0.5) * scale;
                 let lo = ((center - support + 0.5).floor().max(0.0)) as usize;
                 let hi = (((center + support + 0.5).floor()) as usize).min(input);
-                let w: Vec<f64> = (lo..hi)
-                    .map(|x| (1.0 - ((x as f64 - center + 0.5) / filterscale).abs()).max(0.0))
-                    .collect();
+                let w: Vec<f64> =
+                    (lo..hi).map(|x| (1.0 - ((x as f64 - center + 0.5) / filterscale).abs()).max(0.0)).collect();
                 (lo, w)
             })
             .collect();

@@ -110,7 +110,8 @@ impl TractEngine {
     /// default). Several workers then share these threads, so it trades
     /// frames per second at high concurrency for latency at low.
     pub fn with_intra_op_threads(mut self, threads: usize) -> Self {
-        let executor = if threads > 1 { Executor::multithread_with_name(threads, "floorloc-mm") } else { Executor::SingleThread };
+        let executor =
+            if threads > 1 { Executor::multithread_with_name(threads, "floorloc-mm") } else { Executor::SingleThread };
         let aggregator = self.aggregator.iter_mut().flat_map(|a| a.plans.iter_mut());
         for stage in [&mut self.floorplan, &mut self.image, &mut self.fusion].into_iter().chain(aggregator) {
             stage.executor = executor.clone();
@@ -156,10 +157,8 @@ fn positions(
     outlets: &[OutletId],
     wanted: &[&str],
 ) -> Result<Vec<usize>, EngineError> {
-    let labels: Vec<String> = outlets
-        .iter()
-        .map(|o| model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string())
-        .collect();
+    let labels: Vec<String> =
+        outlets.iter().map(|o| model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string()).collect();
     wanted
         .iter()
         .map(|w| {
@@ -336,10 +335,9 @@ impl Engine for TractEngine {
         pairs
             .iter()
             .map(|(image, plan)| {
-                let out = self.fusion.run(tvec![
-                    tensor(name, &[1, ki, c], &image.data)?,
-                    tensor(name, &[1, kf, cf], &plan.data)?
-                ])?;
+                let out = self
+                    .fusion
+                    .run(tvec![tensor(name, &[1, ki, c], &image.data)?, tensor(name, &[1, kf, cf], &plan.data)?])?;
                 let heatmap = floats(name, &out[0])?;
                 expect_len(name, "heatmap", heatmap.len(), h * h)?;
                 let orientation = floats(name, &out[1])?;

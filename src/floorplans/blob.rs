@@ -32,8 +32,7 @@ impl LocalDir {
     }
 
     fn path(&self, key: &str) -> io::Result<PathBuf> {
-        let ok = !key.is_empty()
-            && key.split('/').all(|p| !p.is_empty() && p != "." && p != ".." && !p.contains('\\'));
+        let ok = !key.is_empty() && key.split('/').all(|p| !p.is_empty() && p != "." && p != ".." && !p.contains('\\'));
         if !ok {
             return Err(io::Error::new(io::ErrorKind::InvalidInput, format!("bad key {key:?}")));
         }

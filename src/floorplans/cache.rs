@@ -118,13 +118,7 @@ mod tests {
     use super::*;
 
     fn key(floor: &str, etag: &str) -> CacheKey {
-        CacheKey {
-            tenant: "t".into(),
-            building: "b".into(),
-            floor: floor.into(),
-            etag: etag.into(),
-            model: "m".into(),
-        }
+        CacheKey { tenant: "t".into(), building: "b".into(), floor: floor.into(), etag: etag.into(), model: "m".into() }
     }
 
     fn tokens(n: usize) -> Arc<Tokens> {

@@ -91,10 +91,8 @@ impl Registry {
         let previous = self.get(key);
         let ikey = image_key(key, &record.etag);
         self.store.put(&ikey, image).map_err(io_err(format!("writing {ikey}")))?;
-        let meta = serde_json::to_vec_pretty(&record).map_err(|e| StoreError::Corrupt {
-            key: key.folder(),
-            reason: e.to_string(),
-        })?;
+        let meta = serde_json::to_vec_pretty(&record)
+            .map_err(|e| StoreError::Corrupt { key: key.folder(), reason: e.to_string() })?;
         let mkey = format!("{}meta.json", key.folder());
         self.store.put(&mkey, &meta).map_err(io_err(format!("writing {mkey}")))?;
         let etag = record.etag.clone();

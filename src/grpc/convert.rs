@@ -123,7 +123,13 @@ impl From<Localization> for pb::LocalizeResponse {
     fn from(l: Localization) -> Self {
         let Localization { estimate: e, pixels_per_meter: ppm, world, frames_used, etag, model, timings: t } = l;
         pb::LocalizeResponse {
-            pose: Some(pb::Pose { x_px: e.x_px, y_px: e.y_px, x_m: e.x_px / ppm, y_m: e.y_px / ppm, yaw_deg: e.yaw_deg }),
+            pose: Some(pb::Pose {
+                x_px: e.x_px,
+                y_px: e.y_px,
+                x_m: e.x_px / ppm,
+                y_m: e.y_px / ppm,
+                yaw_deg: e.yaw_deg,
+            }),
             world_pose: world.map(|w| pb::WorldPose { x_m: w.x_m, y_m: w.y_m, yaw_deg: w.yaw_deg }),
             confidence: Some(pb::Confidence {
                 kappa: e.kappa,
@@ -136,7 +142,13 @@ impl From<Localization> for pb::LocalizeResponse {
             candidates: e
                 .candidates
                 .iter()
-                .map(|c| pb::Candidate { x_px: c.x_px, y_px: c.y_px, x_m: c.x_px / ppm, y_m: c.y_px / ppm, mass: c.mass })
+                .map(|c| pb::Candidate {
+                    x_px: c.x_px,
+                    y_px: c.y_px,
+                    x_m: c.x_px / ppm,
+                    y_m: c.y_px / ppm,
+                    mass: c.mass,
+                })
                 .collect(),
             heatmap: e.heatmap.map(|h| pb::Heatmap {
                 width: h.width as u32,

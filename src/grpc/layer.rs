@@ -245,7 +245,9 @@ mod tests {
     #[test]
     fn parses_grpc_timeouts() {
         let mut h = http::HeaderMap::new();
-        for (v, d) in [("5m", Duration::from_millis(5)), ("2S", Duration::from_secs(2)), ("100u", Duration::from_micros(100))] {
+        for (v, d) in
+            [("5m", Duration::from_millis(5)), ("2S", Duration::from_secs(2)), ("100u", Duration::from_micros(100))]
+        {
             h.insert("grpc-timeout", v.parse().unwrap());
             assert_eq!(grpc_timeout(&h), Some(d));
         }
@@ -256,7 +258,10 @@ mod tests {
     #[test]
     fn labels_are_bounded() {
         let l = labels("/floorloc.v1.LocalizationService/Localize");
-        assert_eq!((l.service.as_str(), l.method.as_str(), l.kind), ("floorloc.v1.LocalizationService", "Localize", "unary"));
+        assert_eq!(
+            (l.service.as_str(), l.method.as_str(), l.kind),
+            ("floorloc.v1.LocalizationService", "Localize", "unary")
+        );
         assert_eq!(labels("/evil.Service/x").service, "unknown");
     }
 }

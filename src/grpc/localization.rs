@@ -12,8 +12,8 @@ use tracing::{Instrument, Span};
 use super::{authorize, Failing};
 use crate::auth::Principal;
 use crate::proto as pb;
-use crate::proto::localize_stream_request::Message;
 use crate::proto::localization_service_server::LocalizationService;
+use crate::proto::localize_stream_request::Message;
 use crate::service::{App, LocalizeCommand, ServiceError, StreamConfig};
 
 pub struct LocalizationApi {
@@ -106,17 +106,16 @@ async fn run_stream(
         m = inbound_stream.message() => m.map_err(inbound)?,
     };
     let Some(first) = first else { return Ok(()) };
-    let config = match first.message {
-        Some(Message::Config(c)) => StreamConfig::try_from(c)?,
-        Some(Message::Frame(_)) => {
-            return Err(ServiceError::FailedPrecondition(
+    let config =
+        match first.message {
+            Some(Message::Config(c)) => StreamConfig::try_from(c)?,
+            Some(Message::Frame(_)) => return Err(ServiceError::FailedPrecondition(
                 "the first message of LocalizeStream must be a config (floorplan, mode, sequence_length), not a frame"
                     .into(),
             )
-            .into())
-        }
-        None => return Err(ServiceError::invalid("message", "is empty: set config or frame").into()),
-    };
+            .into()),
+            None => return Err(ServiceError::invalid("message", "is empty: set config or frame").into()),
+        };
     let mut session = app.open_stream(&principal, config).await?;
     for frame_index in 0u64.. {
         let next = tokio::select! {

@@ -216,7 +216,11 @@ impl Pool {
         Ok(())
     }
 
-    pub async fn encode_floorplan(&self, _permit: &Permit, plan: Preprocessed) -> Result<(Tokens, StageTimes), InferError> {
+    pub async fn encode_floorplan(
+        &self,
+        _permit: &Permit,
+        plan: Preprocessed,
+    ) -> Result<(Tokens, StageTimes), InferError> {
         let (reply, rx) = oneshot::channel();
         self.send(Work::Floorplan(plan, reply))?;
         rx.await.map_err(|_| InferError::Worker("the worker dropped the job".into()))?

@@ -44,7 +44,8 @@ impl Worker {
                     let floorplan_encode = started.elapsed();
                     self.metrics.observe_stage(stage::QUEUE, queue.as_secs_f64());
                     self.metrics.observe_stage(stage::FLOORPLAN_ENCODER, floorplan_encode.as_secs_f64());
-                    let _ = reply.send(result.map(|t| (t, StageTimes { queue, floorplan_encode, ..Default::default() })));
+                    let _ =
+                        reply.send(result.map(|t| (t, StageTimes { queue, floorplan_encode, ..Default::default() })));
                 }
                 Work::Frame(frame, reply) => {
                     let mut batch = vec![(*frame, reply, job.enqueued, job.span)];

@@ -64,17 +64,23 @@ impl App {
     }
 
     pub fn record(&self, key: &FloorplanKey) -> Result<Record, ServiceError> {
-        self.registry.get(key).ok_or_else(|| ServiceError::NotFound {
-            building: key.building.clone(),
-            floor: key.floor.clone(),
-        })
+        self.registry
+            .get(key)
+            .ok_or_else(|| ServiceError::NotFound { building: key.building.clone(), floor: key.floor.clone() })
     }
 
-    pub async fn put_floorplan(self: &Arc<Self>, principal: &Principal, cmd: PutFloorplan) -> Result<PutOutcome, ServiceError> {
+    pub async fn put_floorplan(
+        self: &Arc<Self>,
+        principal: &Principal,
+        cmd: PutFloorplan,
+    ) -> Result<PutOutcome, ServiceError> {
         let key = self.key(principal, &cmd.building, &cmd.floor)?;
         let ppm = cmd.pixels_per_meter;
         if !(ppm.is_finite() && ppm > 0.0 && ppm <= 1e5) {
-            return Err(ServiceError::invalid("pixels_per_meter", format!("{ppm} is not a finite number in (0, 100000]")));
+            return Err(ServiceError::invalid(
+                "pixels_per_meter",
+                format!("{ppm} is not a finite number in (0, 100000]"),
+            ));
         }
         if let Some(t) = &cmd.world_transform {
             if !t.is_valid() {
@@ -94,7 +100,8 @@ impl App {
             (cmd.image, d)
         })
         .await?;
-        let (input, format, etag) = decoded.map_err(|source| ServiceError::Decode { what: "floorplan image", source })?;
+        let (input, format, etag) =
+            decoded.map_err(|source| ServiceError::Decode { what: "floorplan image", source })?;
         let decode_time = started.elapsed();
         self.metrics.observe_stage(crate::metrics::stage::DECODE, decode_time.as_secs_f64());
         let geometry = input.geometry;
@@ -161,15 +168,16 @@ impl App {
             crate::floorplans::check_id("building_id", b)?;
         }
         let (records, more) = self.registry.list(&principal.tenant, building, after, limit);
-        let next_after = if more {
-            records.last().map(|r| (r.building_id.clone(), r.floor_id.clone()))
-        } else {
-            None
-        };
+        let next_after = if more { records.last().map(|r| (r.building_id.clone(), r.floor_id.clone())) } else { None };
         Ok(ListPage { floorplans: records.into_iter().map(|r| self.info(r)).collect(), next_after })
     }
 
-    pub async fn delete_floorplan(self: &Arc<Self>, principal: &Principal, building: &str, floor: &str) -> Result<(), ServiceError> {
+    pub async fn delete_floorplan(
+        self: &Arc<Self>,
+        principal: &Principal,
+        building: &str,
+        floor: &str,
+    ) -> Result<(), ServiceError> {
         let key = self.key(principal, building, floor)?;
         let app = self.clone();
         let k = key.clone();
@@ -211,7 +219,8 @@ impl App {
             let bytes = app.registry.image(&k, &r)?.ok_or_else(|| {
                 ServiceError::Internal(format!("the image of {}/{} is missing from the store", k.building, k.floor))
             })?;
-            let d = decode(&bytes, &limits).map_err(|source| ServiceError::Decode { what: "stored floorplan image", source })?;
+            let d = decode(&bytes, &limits)
+                .map_err(|source| ServiceError::Decode { what: "stored floorplan image", source })?;
             Ok(preprocess(&d.rgb, size, &norm))
         })
         .await??;
@@ -229,7 +238,11 @@ impl App {
         Ok((tokens, times.floorplan_encode))
     }
 
-    async fn load_persisted(self: &Arc<Self>, key: &FloorplanKey, record: &Record) -> Result<Option<Arc<Tokens>>, ServiceError> {
+    async fn load_persisted(
+        self: &Arc<Self>,
+        key: &FloorplanKey,
+        record: &Record,
+    ) -> Result<Option<Arc<Tokens>>, ServiceError> {
         let app = self.clone();
         let (k, etag) = (key.clone(), record.etag.clone());
         let loaded = blocking(move || app.registry.load_tokens(&k, &etag, &app.spec.id)).await?;

@@ -58,7 +58,10 @@ pub struct Localization {
 
 pub fn check_options(options: &Options) -> Result<(), ServiceError> {
     if options.top_k > MAX_TOP_K {
-        return Err(ServiceError::invalid("options.top_k", format!("{} is over the limit of {MAX_TOP_K}", options.top_k)));
+        return Err(ServiceError::invalid(
+            "options.top_k",
+            format!("{} is over the limit of {MAX_TOP_K}", options.top_k),
+        ));
     }
     if options.heatmap_size > MAX_HEATMAP_SIZE {
         return Err(ServiceError::invalid(
@@ -81,14 +84,19 @@ pub struct Session {
 }
 
 impl App {
-    pub async fn localize(self: &Arc<Self>, principal: &Principal, cmd: LocalizeCommand) -> Result<Localization, ServiceError> {
+    pub async fn localize(
+        self: &Arc<Self>,
+        principal: &Principal,
+        cmd: LocalizeCommand,
+    ) -> Result<Localization, ServiceError> {
         let started = Instant::now();
         check_options(&cmd.options)?;
         let key = self.key(principal, &cmd.building, &cmd.floor)?;
         let record = self.record(&key)?;
         let permit = self.pool.admit()?;
         let (floorplan, floorplan_encode) = self.floorplan_tokens(&permit, &key, &record).await?;
-        let (mut out, _) = self.run_frame(&permit, &record, floorplan, cmd.image, Vec::new(), false, cmd.options).await?;
+        let (mut out, _) =
+            self.run_frame(&permit, &record, floorplan, cmd.image, Vec::new(), false, cmd.options).await?;
         out.timings.stages.floorplan_encode = floorplan_encode;
         out.timings.total = started.elapsed();
         Ok(out)
@@ -131,9 +139,9 @@ impl App {
         if e.ambiguous {
             self.metrics.ambiguous.inc();
         }
-        let world = record.world_transform.map(|w| {
-            w.apply(e.x_px / record.pixels_per_meter, e.y_px / record.pixels_per_meter, e.yaw_deg)
-        });
+        let world = record
+            .world_transform
+            .map(|w| w.apply(e.x_px / record.pixels_per_meter, e.y_px / record.pixels_per_meter, e.yaw_deg));
         let localization = Localization {
             estimate: out.estimate,
             pixels_per_meter: record.pixels_per_meter,
@@ -147,7 +155,11 @@ impl App {
     }
 
     /// Checks a stream's config and opens its session.
-    pub async fn open_stream(self: &Arc<Self>, principal: &Principal, config: StreamConfig) -> Result<Session, ServiceError> {
+    pub async fn open_stream(
+        self: &Arc<Self>,
+        principal: &Principal,
+        config: StreamConfig,
+    ) -> Result<Session, ServiceError> {
         check_options(&config.options)?;
         let capacity = match config.mode {
             StreamMode::Single if config.sequence_length <= 1 => 1,
@@ -163,11 +175,16 @@ impl App {
                     self.spec.id
                 )))
             }
-            StreamMode::Sequence if (1..=self.spec.max_frames).contains(&config.sequence_length) => config.sequence_length,
+            StreamMode::Sequence if (1..=self.spec.max_frames).contains(&config.sequence_length) => {
+                config.sequence_length
+            }
             StreamMode::Sequence => {
                 return Err(ServiceError::invalid(
                     "sequence_length",
-                    format!("{} is outside 1..={} (the model's longest sequence)", config.sequence_length, self.spec.max_frames),
+                    format!(
+                        "{} is outside 1..={} (the model's longest sequence)",
+                        config.sequence_length, self.spec.max_frames
+                    ),
                 ))
             }
         };

@@ -30,7 +30,9 @@ pub enum ServiceError {
     InvalidId(#[from] InvalidId),
     #[error("{field}: {reason}")]
     InvalidArgument { field: &'static str, reason: String },
-    #[error("no floorplan building_id={building:?} floor_id={floor:?} is registered: register it with PutFloorplan first")]
+    #[error(
+        "no floorplan building_id={building:?} floor_id={floor:?} is registered: register it with PutFloorplan first"
+    )]
     NotFound { building: String, floor: String },
     #[error("{0}")]
     FailedPrecondition(String),
@@ -180,7 +182,11 @@ impl App {
             aggregate: self.spec.has_aggregator(),
             floorplan: Arc::new(tokens),
             post: crate::infer::PostInput {
-                plan: Geometry::new(self.spec.floorplan_size as u32, self.spec.floorplan_size as u32, self.spec.floorplan_size),
+                plan: Geometry::new(
+                    self.spec.floorplan_size as u32,
+                    self.spec.floorplan_size as u32,
+                    self.spec.floorplan_size,
+                ),
                 pixels_per_meter: 1.0,
                 params: self.post,
                 options: Default::default(),
@@ -244,7 +250,5 @@ impl Drop for SessionSlot {
 
 /// Runs blocking work (decoding, file I/O) off the async threads.
 async fn blocking<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> Result<T, ServiceError> {
-    tokio::task::spawn_blocking(f)
-        .await
-        .map_err(|e| ServiceError::Internal(format!("a blocking task failed: {e}")))
+    tokio::task::spawn_blocking(f).await.map_err(|e| ServiceError::Internal(format!("a blocking task failed: {e}")))
 }

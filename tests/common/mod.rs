@@ -156,7 +156,8 @@ pub fn frame_msg(image: Vec<u8>) -> pb::LocalizeStreamRequest {
 pub async fn raw_unary(addr: SocketAddr, path: &str, message: &impl prost::Message, headers: &[(&str, &str)]) -> i32 {
     use http_body_util::BodyExt;
     let io = hyper_util::rt::TokioIo::new(tokio::net::TcpStream::connect(addr).await.unwrap());
-    let (mut sender, conn) = hyper::client::conn::http2::handshake(hyper_util::rt::TokioExecutor::new(), io).await.unwrap();
+    let (mut sender, conn) =
+        hyper::client::conn::http2::handshake(hyper_util::rt::TokioExecutor::new(), io).await.unwrap();
     tokio::spawn(conn);
     let payload = message.encode_to_vec();
     let mut body = vec![0u8];
