@@ -185,10 +185,19 @@ fn the_aggregator_takes_every_frame_count_up_to_its_maximum() {
     let n = shape[0];
     let tokens: Vec<Tokens> = (0..spec.max_frames).map(|i| Tokens::new(k, c, chunk(&data, i % n, n))).collect();
     let refs: Vec<&Tokens> = tokens.iter().collect();
+    // PyTorch's tokens after each of the fixture walk's frames (frames 0..m aggregated)
+    let (by_count_shape, by_count) = fx.tensor("aggregated_by_count");
+    assert_eq!(by_count_shape[0], n);
+    let tol = fx.tolerance();
     for m in 1..=spec.max_frames {
         let out = engine.aggregate(&refs[..m]).unwrap();
         assert_eq!(out.data.len(), k * c, "{m} frames");
         assert!(out.data.iter().all(|v| v.is_finite()), "{m} frames");
+        if m <= n {
+            let d = max_abs_diff(&out.data, &chunk(&by_count, m - 1, n));
+            eprintln!("{m} frames: aggregated tokens max abs diff {d:.2e}");
+            assert!(d <= tol, "{m} frames: {d} over {tol}");
+        }
         if m >= 3 {
             let mut swapped = refs[..m].to_vec();
             swapped.swap(0, 1);

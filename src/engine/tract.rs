@@ -112,7 +112,7 @@ impl TractEngine {
     pub fn with_intra_op_threads(mut self, threads: usize) -> Self {
         let executor =
             if threads > 1 { Executor::multithread_with_name(threads, "floorloc-mm") } else { Executor::SingleThread };
-        let aggregator = self.aggregator.iter_mut().flat_map(|a| a.plans.iter_mut());
+        let aggregator = self.aggregator.iter_mut().flat_map(|a| a.stages_mut());
         for stage in [&mut self.floorplan, &mut self.image, &mut self.fusion].into_iter().chain(aggregator) {
             stage.executor = executor.clone();
         }
@@ -205,8 +205,9 @@ fn build_stage(
     Ok(Stage::new(name, plan, outputs))
 }
 
-/// Aggregator files up to this size get one plan per frame count.
-const PER_COUNT_PLANS_MAX_BYTES: u64 = 16 << 20;
+/// One plan per frame count while the plans' copies of the aggregator file
+/// (its size times the frame counts) stay under this.
+const PER_COUNT_PLANS_MAX_BYTES: u64 = 64 << 20;
 
 /// The aggregator takes 1..=max_frames frames. A small one gets one plan per
 /// frame count, each optimised for its concrete shape: one plan with a
@@ -216,9 +217,14 @@ const PER_COUNT_PLANS_MAX_BYTES: u64 = 16 << 20;
 /// large aggregator (the paper size: 38.6 MB, +175 MiB for seven plans and
 /// no faster, its matrix products being large anyway) keeps one symbolic plan.
 struct Aggregator {
-    /// one plan (symbolic frame count), or plan i for i + 1 frames
-    plans: Vec<Stage>,
+    plans: AggregatorPlans,
     max_frames: usize,
+}
+
+enum AggregatorPlans {
+    /// plan i aggregates i + 1 frames
+    PerCount(Vec<Stage>),
+    Symbolic(Stage),
 }
 
 impl Aggregator {
@@ -231,10 +237,14 @@ impl Aggregator {
         let err = |e| EngineError::stage(name, e);
         let model = load_model(name, path)?;
         let size = std::fs::metadata(path).map_err(|e| EngineError::stage(name, e))?.len();
-        let plans = if size <= per_count_max {
-            (1..=max_frames)
-                .map(|m| build_stage(name, model.clone(), &[("frame_tokens", vec![1, m, ki, c])], &["image_tokens"]))
-                .collect::<Result<_, _>>()?
+        let plans = if size.saturating_mul(max_frames as u64) <= per_count_max {
+            AggregatorPlans::PerCount(
+                (1..=max_frames)
+                    .map(|m| {
+                        build_stage(name, model.clone(), &[("frame_tokens", vec![1, m, ki, c])], &["image_tokens"])
+                    })
+                    .collect::<Result<_, _>>()?,
+            )
         } else {
             let mut model = model;
             let frames = model.symbols.sym("M");
@@ -243,7 +253,7 @@ impl Aggregator {
             let outlets = model.output_outlets().map_err(err)?.to_vec();
             let outputs = positions(name, &model, &outlets, &["image_tokens"])?;
             let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
-            vec![Stage::new(name, plan, outputs)]
+            AggregatorPlans::Symbolic(Stage::new(name, plan, outputs))
         };
         Ok(Aggregator { plans, max_frames })
     }
@@ -255,7 +265,17 @@ impl Aggregator {
                 reason: format!("takes 1 to {} frames, got {frames}", self.max_frames),
             });
         }
-        Ok(if self.plans.len() == self.max_frames { &self.plans[frames - 1] } else { &self.plans[0] })
+        Ok(match &self.plans {
+            AggregatorPlans::PerCount(plans) => &plans[frames - 1],
+            AggregatorPlans::Symbolic(plan) => plan,
+        })
+    }
+
+    fn stages_mut(&mut self) -> Box<dyn Iterator<Item = &mut Stage> + '_> {
+        match &mut self.plans {
+            AggregatorPlans::PerCount(plans) => Box::new(plans.iter_mut()),
+            AggregatorPlans::Symbolic(plan) => Box::new(std::iter::once(plan)),
+        }
     }
 }
 
@@ -375,7 +395,8 @@ mod tests {
         let (m, ki, c) = (spec.max_frames, spec.image_tokens, spec.dim);
         let per_count = Aggregator::load_with(&path, m, ki, c, u64::MAX).unwrap();
         let symbolic = Aggregator::load_with(&path, m, ki, c, 0).unwrap();
-        assert_eq!((per_count.plans.len(), symbolic.plans.len()), (m, 1));
+        assert!(matches!(&per_count.plans, AggregatorPlans::PerCount(p) if p.len() == m));
+        assert!(matches!(symbolic.plans, AggregatorPlans::Symbolic(_)));
         for frames in [1, 2, m] {
             let (a, b) = (run(&per_count, frames, ki, c), run(&symbolic, frames, ki, c));
             let d = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);

@@ -57,6 +57,8 @@ def write_fixtures(model: SLoFT, out: Path, seed: int = 0, floor_seed: int | Non
         n = it.shape[0]
         heat, orient, kappa = model.fusion(it, fpt.expand(n, -1, -1))
         agg = model.aggregator(it[None])
+        # the tokens after each frame of the walk: frames 0..m-1 aggregated, m = 1..n
+        by_count = torch.cat([model.aggregator(it[None, :m]) for m in range(1, n + 1)])
         sh, so, sk = model.fusion(agg, fpt)
     _save(tensors, "floorplan_input", fp[None], out)
     _save(tensors, "image_input", imgs, out)
@@ -66,6 +68,7 @@ def write_fixtures(model: SLoFT, out: Path, seed: int = 0, floor_seed: int | Non
     _save(tensors, "orientation", orient.numpy(), out)
     _save(tensors, "kappa", kappa.numpy(), out)
     _save(tensors, "aggregated_tokens", agg.numpy(), out)
+    _save(tensors, "aggregated_by_count", by_count.numpy(), out)
     _save(tensors, "seq_heatmap", sh.numpy(), out)
     _save(tensors, "seq_orientation", so.numpy(), out)
     _save(tensors, "seq_kappa", sk.numpy(), out)

@@ -33,7 +33,7 @@ def softmax(x: torch.Tensor, dim: int, cap: int | None = None) -> torch.Tensor:
 def row_max(x: torch.Tensor, cap: int | None = None) -> torch.Tensor:
     """x.amax(dim=-1, keepdim=True). Exported, short rows (up to 256) take
     their maximum by MaxPool over the last axis: tract's ReduceMax costs
-    about 0.35 us per row whatever its length (1.3 ms for the 2,304 rows of
+    0.25-0.75 us per row whatever its length (1.3 ms for the 2,304 rows of
     10 room types, where its MaxPool takes 0.014 ms), while over long rows
     (a ViT's 1,374 keys) it beats a pool with a long window. A symbolic
     length (at most `cap`) is padded with -inf to cap first, so the pool's
@@ -46,7 +46,8 @@ def row_max(x: torch.Tensor, cap: int | None = None) -> torch.Tensor:
     if not isinstance(n, int):
         if cap is None or cap > 256:
             raise ValueError("row_max over a symbolic length needs a cap of at most 256")
-        pad = torch.full((*lead, cap), -math.inf, dtype=x.dtype)
+        # (the exported length's upper bound is the cap, so nothing is cut off)
+        pad = torch.full((*lead, cap), -math.inf, dtype=x.dtype, device=x.device)
         x, n = torch.cat([x, pad], dim=-1)[..., :cap], cap
     # pooled as [N, C, L]: the leading axes as they are where there are two
     # (a reshape of a matmul's output into other rows costs a copy in tract)
@@ -171,9 +172,12 @@ class SelfBlock(nn.Module):
         layers it feeds (LN(x) W^T + b = n(x) (W diag g)^T + (b + W s), n(x)
         the normalised x), and the LayerNorms left without them. The same
         function; tract then does not apply a broadcast scale and shift to
-        every token (0.75 ms of the aggregator's 7.7 over seven frames)."""
+        every token (0.75 ms of the aggregator's 7.7 over seven frames).
+        A second call changes nothing."""
         for name, linears in (("ln1", (self.attn.q, self.attn.k, self.attn.v)), ("ln2", (self.mlp.fc1,))):
             ln = getattr(self, name)
+            if not ln.elementwise_affine:  # folded already
+                continue
             for lin in linears:
                 lin.bias += lin.weight @ ln.bias
                 lin.weight *= ln.weight

@@ -113,27 +113,39 @@ def test_layer_norms_folded_into_their_linears_leave_the_block_unchanged():
 
 
 def test_row_max_as_exported_is_the_row_max(tmp_path):
-    """model.row_max exports as MaxPool (one or two passes, a symbolic length
-    padded to its cap); onnxruntime gives the max of every row."""
+    """model.row_max exports rows up to 256 as MaxPool (one pass up to 64, two
+    above where the length factors, a symbolic length padded to its cap) and
+    longer rows as ReduceMax; onnxruntime gives the max of every row."""
     import numpy as np
+    import onnx
     import onnxruntime as ort
 
     from floorloc_trainer.model import row_max
 
-    class Max(torch.nn.Module):
-        def forward(self, x, y, z):
-            return row_max(x), row_max(y), row_max(z, cap=7)
+    shapes = {"short": (3, 40, 10), "two_pass": (4, 256, 256), "prime": (2, 6, 97), "one_d": (12,),
+              "four_d": (2, 3, 5, 16), "long": (2, 3, 300), "frames": (2, 5, 3)}
 
-    args = (torch.randn(3, 40, 10), torch.randn(4, 256, 256), torch.randn(2, 5, 3))
+    class Max(torch.nn.Module):
+        def __init__(self, name):
+            super().__init__()
+            self.name = name
+
+        def forward(self, x):
+            return row_max(x, cap=7 if self.name == "frames" else None)
+
     frames = torch.export.Dim("frames", min=1, max=7)
-    path = tmp_path / "max.onnx"
-    torch.onnx.export(Max(), args, path, dynamo=True, opset_version=18, input_names=["x", "y", "z"],
-                      dynamic_shapes={"x": None, "y": None, "z": {2: frames}})
-    sess = ort.InferenceSession(str(path))
-    for z in (args[2], torch.randn(2, 5, 1) - 100.0, torch.randn(2, 5, 7)):
-        feed = {"x": args[0].numpy(), "y": args[1].numpy(), "z": z.numpy()}
-        for got, t in zip(sess.run(None, feed), (args[0], args[1], z)):
-            assert np.array_equal(got, t.amax(dim=-1, keepdim=True).numpy())
+    for name, shape in shapes.items():
+        x = torch.randn(*shape)
+        path = tmp_path / f"{name}.onnx"
+        torch.onnx.export(Max(name), (x,), path, dynamo=True, opset_version=18, input_names=["x"],
+                          dynamic_shapes={"x": {2: frames}} if name == "frames" else None)
+        ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+        assert ("ReduceMax" in ops) == (name == "long") and ("MaxPool" in ops) == (name != "long"), (name, ops)
+        sess = ort.InferenceSession(str(path))
+        cases = [x] + ([torch.randn(2, 5, 1) - 100.0, torch.randn(2, 5, 7)] if name == "frames" else [])
+        for z in cases:
+            (got,) = sess.run(None, {"x": z.numpy()})
+            assert np.array_equal(got, z.amax(dim=-1, keepdim=True).numpy()), name
 
 
 def test_heatmap_softmax_factorises_into_cell_and_sub_cell():
