@@ -13,6 +13,7 @@ A check of the pipeline ("marked") draws the true heading into the crop as
 a line from its centre: that must be learned at once.
 
     python -m floorloc_trainer.probe_yaw --steps 800
+    python -m floorloc_trainer.probe_yaw --steps 800 --modes crop --open-m 3   # views that look into the room
 
 Reads the training and validation pools that `train` cached (.cache/).
 """
@@ -31,7 +32,7 @@ from torch import nn
 from . import config as configs
 from .data import frames_to_tensor
 from .model import conv_bn
-from .train import load_or_build_pool
+from .train import load_or_build_geometry, load_or_build_pool
 
 BINS = 12
 CROP_PX = 96  # preprocessed plan pixels across the crop (half the 192 px plan)
@@ -70,18 +71,21 @@ class Probe(nn.Module):
 
 
 class Samples:
-    def __init__(self, pool, cfg, seed: int):
+    def __init__(self, pool, cfg, seed: int, keep: np.ndarray | None = None):
+        """keep [floors, walks, frames]: the frames to draw from (all if None)."""
         self.pool, self.cfg = pool, cfg
         self.rng = np.random.default_rng(seed)
         self.plans = torch.from_numpy(np.stack([fs.plan for fs in pool]))
+        shape = (len(pool), *pool[0].xy.shape[:2])
+        self.frames = np.argwhere(np.ones(shape, bool) if keep is None else keep)  # [n, (floor, walk, frame)]
 
     def batch(self, n: int, mode: str):
         rng, cfg = self.rng, self.cfg
-        f = rng.integers(0, len(self.pool), n)
+        picked = self.frames[rng.integers(0, len(self.frames), n)]
+        f = picked[:, 0]
         frames, xy, yaw = [], [], []
-        for i in f:
+        for i, w, t in picked:
             fs = self.pool[i]
-            w, t = rng.integers(0, fs.xy.shape[0]), rng.integers(0, fs.xy.shape[1])
             frames.append(fs.frames[w, t])
             xy.append(fs.xy[w, t])
             yaw.append(fs.yaw[w, t])
@@ -136,12 +140,23 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--modes", default="crop,blank,marked", help="which inputs to run, in order")
+    ap.add_argument("--open-m", type=float, default=0.0,
+                    help="only frames whose longest geometric ray (+-20 deg) reaches this far (m); validated "
+                         "on the last 100 training floors, held out (needs the geometry cache of tiny-geo)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = configs.get("tiny")
     cache = Path(args.cache) if args.cache else None
-    train = Samples(load_or_build_pool("train", args.floors, cfg, 4, cache), cfg, args.seed)
-    val = Samples(load_or_build_pool("val", 60, cfg, 1, cache), cfg, args.seed + 1)
+    pool = load_or_build_pool("train", args.floors, cfg, 4, cache)
+    if args.open_m > 0:
+        geo = load_or_build_geometry("train", args.floors, 4, pool, configs.get("tiny-geo"), cache)
+        keep = np.exp(np.stack(geo["view_depth"])).max(-1) >= args.open_m  # [floors, walks, frames]
+        print(f"frames with a ray reaching {args.open_m} m: {keep.mean():.1%}")
+        train = Samples(pool[:-100], cfg, args.seed, keep[:-100])
+        val = Samples(pool[-100:], cfg, args.seed + 1, keep[-100:])
+    else:
+        train = Samples(pool, cfg, args.seed)
+        val = Samples(load_or_build_pool("val", 60, cfg, 1, cache), cfg, args.seed + 1)
     for mode in args.modes.split(","):
         run(train, val, args.steps, mode, args.seed)
 
