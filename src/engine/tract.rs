@@ -176,14 +176,17 @@ fn load_stage(
     inputs: &[(&str, Vec<usize>)],
     outputs: &[&str],
 ) -> Result<Stage, EngineError> {
-    build_stage(name, load_model(name, path)?, inputs, outputs)
+    let inputs: Vec<(&str, TVec<TDim>)> =
+        inputs.iter().map(|(n, s)| (*n, s.iter().map(|d| d.to_dim()).collect())).collect();
+    build_stage(name, load_model(name, path)?, &inputs, outputs)
 }
 
-/// A parsed stage typed with `inputs`' shapes, optimised and made runnable.
+/// A parsed stage typed with `inputs`' shapes (symbolic where a dim is),
+/// optimised and made runnable.
 fn build_stage(
     name: &'static str,
     mut model: InferenceModel,
-    inputs: &[(&str, Vec<usize>)],
+    inputs: &[(&str, TVec<TDim>)],
     outputs: &[&str],
 ) -> Result<Stage, EngineError> {
     let err = |e| EngineError::stage(name, e);
@@ -197,7 +200,7 @@ fn build_stage(
     let order: Vec<OutletId> = at.iter().map(|i| input_outlets[*i]).collect();
     model.set_input_outlets(&order).map_err(err)?;
     for (slot, (_, shape)) in inputs.iter().enumerate() {
-        model.set_input_fact(slot, f32::fact(shape).into()).map_err(err)?;
+        model.set_input_fact(slot, f32::fact(shape.clone()).into()).map_err(err)?;
     }
     let output_outlets = model.output_outlets().map_err(err)?.to_vec();
     let outputs = positions(name, &model, &output_outlets, outputs)?;
@@ -234,26 +237,19 @@ impl Aggregator {
 
     fn load_with(path: &Path, max_frames: usize, ki: usize, c: usize, per_count_max: u64) -> Result<Self, EngineError> {
         let name = "sequence_aggregator";
-        let err = |e| EngineError::stage(name, e);
         let model = load_model(name, path)?;
         let size = std::fs::metadata(path).map_err(|e| EngineError::stage(name, e))?.len();
+        let build = |model, frames: TDim| {
+            let shape = tvec![1.to_dim(), frames, ki.to_dim(), c.to_dim()];
+            build_stage(name, model, &[("frame_tokens", shape)], &["image_tokens"])
+        };
         let plans = if size.saturating_mul(max_frames as u64) <= per_count_max {
             AggregatorPlans::PerCount(
-                (1..=max_frames)
-                    .map(|m| {
-                        build_stage(name, model.clone(), &[("frame_tokens", vec![1, m, ki, c])], &["image_tokens"])
-                    })
-                    .collect::<Result<_, _>>()?,
+                (1..=max_frames).map(|m| build(model.clone(), m.to_dim())).collect::<Result<_, _>>()?,
             )
         } else {
-            let mut model = model;
             let frames = model.symbols.sym("M");
-            let shape: TVec<TDim> = tvec![1.to_dim(), frames.into(), ki.to_dim(), c.to_dim()];
-            model.set_input_fact(0, f32::fact(shape).into()).map_err(err)?;
-            let outlets = model.output_outlets().map_err(err)?.to_vec();
-            let outputs = positions(name, &model, &outlets, &["image_tokens"])?;
-            let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
-            AggregatorPlans::Symbolic(Stage::new(name, plan, outputs))
+            AggregatorPlans::Symbolic(build(model, frames.into())?)
         };
         Ok(Aggregator { plans, max_frames })
     }
@@ -271,10 +267,10 @@ impl Aggregator {
         })
     }
 
-    fn stages_mut(&mut self) -> Box<dyn Iterator<Item = &mut Stage> + '_> {
+    fn stages_mut(&mut self) -> &mut [Stage] {
         match &mut self.plans {
-            AggregatorPlans::PerCount(plans) => Box::new(plans.iter_mut()),
-            AggregatorPlans::Symbolic(plan) => Box::new(std::iter::once(plan)),
+            AggregatorPlans::PerCount(plans) => plans,
+            AggregatorPlans::Symbolic(plan) => std::slice::from_mut(plan),
         }
     }
 }

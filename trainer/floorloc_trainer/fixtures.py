@@ -56,9 +56,9 @@ def write_fixtures(model: SLoFT, out: Path, seed: int = 0, floor_seed: int | Non
         it = model.image_encoder(torch.from_numpy(imgs))
         n = it.shape[0]
         heat, orient, kappa = model.fusion(it, fpt.expand(n, -1, -1))
-        agg = model.aggregator(it[None])
         # the tokens after each frame of the walk: frames 0..m-1 aggregated, m = 1..n
         by_count = torch.cat([model.aggregator(it[None, :m]) for m in range(1, n + 1)])
+        agg = by_count[-1:]  # the whole walk
         sh, so, sk = model.fusion(agg, fpt)
     _save(tensors, "floorplan_input", fp[None], out)
     _save(tensors, "image_input", imgs, out)

@@ -22,10 +22,9 @@ def softmax(x: torch.Tensor, dim: int, cap: int | None = None) -> torch.Tensor:
     over a few frames) cost tens of milliseconds. (exp(x - logsumexp(x))
     is the same function too, but computes every exp twice.) `cap`: an upper
     bound on the length of `dim` where the exported length is symbolic (the
-    frames of a sequence)."""
+    frames of a sequence). Over the last axis only (every caller's)."""
     if dim not in (-1, x.dim() - 1):
-        x = x.transpose(dim, -1)
-        return softmax(x, -1, cap).transpose(dim, -1)
+        raise ValueError("softmax here runs over the last axis")
     e = torch.exp(x - row_max(x, cap))
     return e / e.sum(dim=-1, keepdim=True)
 
