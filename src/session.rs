@@ -51,7 +51,7 @@ mod tests {
             let h = ring.history();
             used.push(h.len() + 1);
             if i >= 2 {
-                assert_eq!(h.iter().map(|x| x.data[0]).collect::<Vec<_>>(), [(i - 2) as f32, (i - 1) as f32]);
+                assert_eq!(h.iter().map(|x| x.data()[0]).collect::<Vec<_>>(), [(i - 2) as f32, (i - 1) as f32]);
             }
             ring.push(t(i as f32));
         }

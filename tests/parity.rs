@@ -93,7 +93,7 @@ fn stages_match_pytorch_and_poses_decode_as_expected() {
     let (_, plan_input) = fx.tensor("floorplan_input");
     let plan = Preprocessed { size: spec.floorplan_size, data: plan_input, geometry: plan_geometry };
     let plan_tokens = engine.encode_floorplan(&plan).unwrap();
-    let d = max_abs_diff(&plan_tokens.data, &fx.tensor("floorplan_tokens").1);
+    let d = max_abs_diff(plan_tokens.data(), &fx.tensor("floorplan_tokens").1);
     eprintln!("floorplan_tokens max abs diff {d:e}");
     assert!(d <= tol, "floorplan_tokens differ by {d}");
 
@@ -114,7 +114,7 @@ fn stages_match_pytorch_and_poses_decode_as_expected() {
             geometry: Geometry::new(320, 240, spec.image_size),
         };
         let tokens = engine.encode_images(&[&frame]).unwrap().remove(0);
-        worst[0] = worst[0].max(max_abs_diff(&tokens.data, &chunk(&want_tokens, i, n)));
+        worst[0] = worst[0].max(max_abs_diff(tokens.data(), &chunk(&want_tokens, i, n)));
         let out = engine.fuse(&[(&tokens, &plan_tokens)]).unwrap().remove(0);
         worst[1] = worst[1].max(max_abs_diff(&out.heatmap, &chunk(&want_heat, i, n)));
         worst[2] = worst[2].max(max_abs_diff(&out.orientation, &chunk(&want_orient, i, n)));
@@ -128,7 +128,7 @@ fn stages_match_pytorch_and_poses_decode_as_expected() {
 
     let refs: Vec<&Tokens> = all_tokens.iter().collect();
     let aggregated = engine.aggregate(&refs).unwrap();
-    let d = max_abs_diff(&aggregated.data, &fx.tensor("aggregated_tokens").1);
+    let d = max_abs_diff(aggregated.data(), &fx.tensor("aggregated_tokens").1);
     let out = engine.fuse(&[(&aggregated, &plan_tokens)]).unwrap().remove(0);
     let ds = [
         d,
@@ -191,10 +191,10 @@ fn the_aggregator_takes_every_frame_count_up_to_its_maximum() {
     let tol = fx.tolerance();
     for m in 1..=spec.max_frames {
         let out = engine.aggregate(&refs[..m]).unwrap();
-        assert_eq!(out.data.len(), k * c, "{m} frames");
-        assert!(out.data.iter().all(|v| v.is_finite()), "{m} frames");
+        assert_eq!(out.data().len(), k * c, "{m} frames");
+        assert!(out.data().iter().all(|v| v.is_finite()), "{m} frames");
         if m <= n {
-            let d = max_abs_diff(&out.data, &chunk(&by_count, m - 1, n));
+            let d = max_abs_diff(out.data(), &chunk(&by_count, m - 1, n));
             eprintln!("{m} frames: aggregated tokens max abs diff {d:.2e}");
             assert!(d <= tol, "{m} frames: {d} over {tol}");
         }
@@ -202,7 +202,7 @@ fn the_aggregator_takes_every_frame_count_up_to_its_maximum() {
             let mut swapped = refs[..m].to_vec();
             swapped.swap(0, 1);
             let again = engine.aggregate(&swapped).unwrap();
-            let d = max_abs_diff(&out.data, &again.data);
+            let d = max_abs_diff(out.data(), again.data());
             assert!(d < 1e-4, "{m} frames: past frames swapped changed the tokens by {d}");
         }
     }

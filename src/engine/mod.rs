@@ -13,6 +13,8 @@ pub mod vonmises;
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use tract_onnx::prelude::{IntoTValue, IntoTensor, TValue, Tensor};
+
 pub use manifest::ModelSpec;
 pub use preprocess::Preprocessed;
 
@@ -34,21 +36,68 @@ impl EngineError {
 /// Encoder output: `rows` tokens of `dim` floats, row-major. Treated as
 /// opaque outside the engine; cached for floorplans and held by sequence
 /// sessions for frames.
-#[derive(Debug, Clone, PartialEq)]
+///
+/// The floats live in the engine's own tensor (`[1, rows, dim]`, shared, never
+/// mutated): a stage's output becomes `Tokens` without a copy, and a later
+/// stage reads cached tokens without one (a floorplan's are 864 KiB for the
+/// tiny bundle, read by every frame).
+#[derive(Clone)]
 pub struct Tokens {
     pub rows: usize,
     pub dim: usize,
-    pub data: Vec<f32>,
+    value: TValue,
 }
 
 impl Tokens {
+    /// Tokens from their floats (copied once into the engine's tensor).
     pub fn new(rows: usize, dim: usize, data: Vec<f32>) -> Self {
-        debug_assert_eq!(rows * dim, data.len());
-        Tokens { rows, dim, data }
+        assert_eq!(rows * dim, data.len(), "tokens: {rows} x {dim} is not {} floats", data.len());
+        let tensor = Tensor::from_shape(&[1, rows, dim], &data).expect("the shape was checked");
+        Tokens { rows, dim, value: tensor.into_tvalue() }
+    }
+
+    /// Tokens holding a stage's output as it is: plain f32, `rows x dim`
+    /// values in all (any shape with that count; it is read as `[1, rows, dim]`).
+    pub(crate) fn from_value(rows: usize, dim: usize, value: TValue) -> Result<Self, String> {
+        let len = match value.as_plain_ram() {
+            Some(view) => view.as_slice::<f32>().map_err(|e| format!("{e:#}"))?.len(),
+            None => return Err("the tensor is not plain f32 in memory".into()),
+        };
+        if len != rows * dim {
+            return Err(format!("{len} values, expected {rows} x {dim}"));
+        }
+        let value = if value.shape() == [1, rows, dim] {
+            value
+        } else {
+            value.into_tensor().into_shape(&[1, rows, dim]).map_err(|e| format!("{e:#}"))?.into_tvalue()
+        };
+        Ok(Tokens { rows, dim, value })
+    }
+
+    pub fn data(&self) -> &[f32] {
+        // Both constructors check that the tensor is plain f32 of rows x dim values.
+        self.value.as_plain_ram().and_then(|v| v.as_slice::<f32>().ok()).expect("tokens are plain f32")
+    }
+
+    /// The tensor `[1, rows, dim]`, shared (a stage input without a copy).
+    pub(crate) fn value(&self) -> TValue {
+        self.value.clone()
     }
 
     pub fn bytes(&self) -> usize {
-        self.data.len() * std::mem::size_of::<f32>()
+        self.rows * self.dim * std::mem::size_of::<f32>()
+    }
+}
+
+impl PartialEq for Tokens {
+    fn eq(&self, other: &Self) -> bool {
+        (self.rows, self.dim) == (other.rows, other.dim) && self.data() == other.data()
+    }
+}
+
+impl std::fmt::Debug for Tokens {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Tokens").field("rows", &self.rows).field("dim", &self.dim).finish_non_exhaustive()
     }
 }
 

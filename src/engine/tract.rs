@@ -284,6 +284,12 @@ fn floats(name: &'static str, value: &TValue) -> Result<Vec<f32>, EngineError> {
     Ok(view.as_slice::<f32>().map_err(|e| EngineError::stage(name, e))?.to_vec())
 }
 
+/// The stage's first output as tokens (no copy: the tokens hold the tensor).
+fn tokens(name: &'static str, what: &str, rows: usize, dim: usize, out: Vec<TValue>) -> Result<Tokens, EngineError> {
+    let value = out.into_iter().next().ok_or_else(|| EngineError::stage(name, format!("{what}: no output")))?;
+    Tokens::from_value(rows, dim, value).map_err(|reason| EngineError::stage(name, format!("{what}: {reason}")))
+}
+
 fn expect_len(name: &'static str, what: &str, got: usize, want: usize) -> Result<(), EngineError> {
     if got == want {
         Ok(())
@@ -301,10 +307,8 @@ impl Engine for TractEngine {
         let s = self.spec.floorplan_size;
         let input = tensor(self.floorplan.name, &[1, 3, s, s], &plan.data)?;
         let out = self.floorplan.run(tvec![input])?;
-        let data = floats(self.floorplan.name, &out[0])?;
         let (k, c) = (self.spec.floorplan_tokens, self.spec.floorplan_dim);
-        expect_len(self.floorplan.name, "floorplan_tokens", data.len(), k * c)?;
-        Ok(Tokens::new(k, c, data))
+        tokens(self.floorplan.name, "floorplan_tokens", k, c, out)
     }
 
     fn encode_images(&self, frames: &[&Preprocessed]) -> Result<Vec<Tokens>, EngineError> {
@@ -314,10 +318,7 @@ impl Engine for TractEngine {
             .iter()
             .map(|frame| {
                 let input = tensor(self.image.name, &[1, 3, s, s], &frame.data)?;
-                let out = self.image.run(tvec![input])?;
-                let data = floats(self.image.name, &out[0])?;
-                expect_len(self.image.name, "image_tokens", data.len(), k * c)?;
-                Ok(Tokens::new(k, c, data))
+                tokens(self.image.name, "image_tokens", k, c, self.image.run(tvec![input])?)
             })
             .collect()
     }
@@ -334,13 +335,11 @@ impl Engine for TractEngine {
         let (k, c) = (self.spec.image_tokens, self.spec.dim);
         let mut data = Vec::with_capacity(frames.len() * k * c);
         for f in frames {
-            data.extend_from_slice(&f.data);
+            expect_len(stage.name, "a frame's image_tokens", f.data().len(), k * c)?;
+            data.extend_from_slice(f.data());
         }
         let input = tensor(stage.name, &[1, frames.len(), k, c], &data)?;
-        let out = stage.run(tvec![input])?;
-        let data = floats(stage.name, &out[0])?;
-        expect_len(stage.name, "image_tokens", data.len(), k * c)?;
-        Ok(Tokens::new(k, c, data))
+        tokens(stage.name, "image_tokens", k, c, stage.run(tvec![input])?)
     }
 
     fn fuse(&self, pairs: &[(&Tokens, &Tokens)]) -> Result<Vec<FusionOutput>, EngineError> {
@@ -351,9 +350,10 @@ impl Engine for TractEngine {
         pairs
             .iter()
             .map(|(image, plan)| {
-                let out = self
-                    .fusion
-                    .run(tvec![tensor(name, &[1, ki, c], &image.data)?, tensor(name, &[1, kf, cf], &plan.data)?])?;
+                // the cached tokens go in as they are held (`Tokens::value`), not copied
+                expect_len(name, "image_tokens", image.rows * image.dim, ki * c)?;
+                expect_len(name, "floorplan_tokens", plan.rows * plan.dim, kf * cf)?;
+                let out = self.fusion.run(tvec![image.value(), plan.value()])?;
                 let heatmap = floats(name, &out[0])?;
                 expect_len(name, "heatmap", heatmap.len(), h * h)?;
                 let orientation = floats(name, &out[1])?;

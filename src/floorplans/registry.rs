@@ -192,7 +192,7 @@ fn encode_tokens(tokens: &Tokens) -> Vec<u8> {
     out.extend_from_slice(TOKENS_MAGIC);
     out.extend_from_slice(&(tokens.rows as u32).to_le_bytes());
     out.extend_from_slice(&(tokens.dim as u32).to_le_bytes());
-    for v in &tokens.data {
+    for v in tokens.data() {
         out.extend_from_slice(&v.to_le_bytes());
     }
     out

@@ -122,7 +122,7 @@ impl Engine for FakeEngine {
             .iter()
             .map(|(image, _)| {
                 // Peak in row 3, at a column that tells the aggregate length.
-                let col = (image.data[0].abs() as usize).min(SIZE - 1);
+                let col = (image.data()[0].abs() as usize).min(SIZE - 1);
                 let mut heatmap = vec![0.0; SIZE * SIZE];
                 heatmap[3 * SIZE + col] = 20.0;
                 FusionOutput { heatmap, heatmap_size: SIZE, orientation: [0.0, 1.0], kappa_raw: 0.5 }
