@@ -60,6 +60,10 @@ class ModelConfig:
     walls_steps: int = 96  # fine cells a ray marches (96 = 48 token cells for tiny)
     walls_width: int = 32
     walls_sharpen: float = 3.0  # the wall logits are scaled by this before the march
+    # dilations of 3x3 conv blocks (yaw_context_channels wide) that only the
+    # orientation heads read: each cell's yaw then sees the plan ~sum(2 d) cells around it
+    yaw_context: tuple[int, ...] = ()
+    yaw_context_channels: int = 16
     # name of the generated data (pools, room maps) this configuration trains on:
     # configurations with the same input sizes share it ("" = name)
     data: str = ""
@@ -141,7 +145,15 @@ def tiny_walls() -> ModelConfig:
     return replace(tiny_geo(), name="sloft-tiny-walls", geo_plan="walls")
 
 
-CONFIGS = {"paper": paper, "tiny": tiny, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
+def tiny_yaw_context() -> ModelConfig:
+    """`tiny` whose orientation heads also read dilated blocks over the plan
+    around each cell (receptive field 31 cells instead of 5)."""
+    from dataclasses import replace
+
+    return replace(tiny(), name="sloft-tiny-yawctx", data="sloft-tiny", yaw_context=(1, 2, 4, 8))
+
+
+CONFIGS = {"paper": paper, "tiny-yawctx": tiny_yaw_context, "tiny": tiny, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
            "tiny-walls": tiny_walls}
 
 

@@ -216,9 +216,9 @@ class ViTEncoder(nn.Module):
         return self.norm(t)[:, 1 + self.cfg.registers:]
 
 
-def conv_bn(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout),
-                         nn.ReLU(inplace=True))
+def conv_bn(cin: int, cout: int, stride: int = 1, k: int = 3, dilation: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, dilation * (k // 2), dilation=dilation, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
 class ResBlock(nn.Module):
@@ -480,9 +480,17 @@ class Fusion(nn.Module):
         self.blocks = nn.Sequential(*blocks)
         self.cell_refine = nn.Conv2d(ch, 1, 1)
         self.heat = nn.Conv2d(ch, self.r * self.r, 1)
-        self.yaw_refine = nn.Conv2d(ch, k, 1)
-        self.dir_refine = nn.Conv2d(ch, 2, 1)
-        self.kappa_head = nn.Conv2d(ch, 1, 1)
+        # the orientation heads read x, plus (cfg.yaw_context) a wider view of
+        # the plan around each cell: dilated 3x3 blocks over a few channels
+        self.yaw_ctx = None
+        ych = ch
+        if cfg.yaw_context:
+            cc = cfg.yaw_context_channels
+            self.yaw_ctx = nn.Sequential(conv_bn(ch, cc, k=1), *(conv_bn(cc, cc, dilation=d) for d in cfg.yaw_context))
+            ych = ch + cc
+        self.yaw_refine = nn.Conv2d(ych, k, 1)
+        self.dir_refine = nn.Conv2d(ych, 2, 1)
+        self.kappa_head = nn.Conv2d(ych, 1, 1)
         self.geometric = cfg.geometric
         if cfg.geometric:
             self._init_geometric(cfg)
@@ -619,13 +627,14 @@ class Fusion(nn.Module):
         heat = sub.reshape(n, r, r, g, g).permute(0, 3, 1, 4, 2).reshape(n, 1, g * r, g * r)
         # per-cell position weights = softmax over cells of the cell logits
         w = softmax(cell.reshape(n, g * g), dim=1)[:, :, None]  # [n, g*g, 1]
-        yaw_logits = (scores + self.yaw_refine(x)).reshape(n, k, g * g).transpose(1, 2)  # [n, g*g, k]
+        yx = x if self.yaw_ctx is None else torch.cat([x, self.yaw_ctx(x)], dim=1)
+        yaw_logits = (scores + self.yaw_refine(yx)).reshape(n, k, g * g).transpose(1, 2)  # [n, g*g, k]
         mean_dir = torch.matmul(softmax(yaw_logits, dim=2), self.bin_dirs)  # [n, g*g, 2]
-        d_cell = torch.tanh(mean_dir + self.dir_refine(x).reshape(n, 2, g * g).transpose(1, 2))
+        d_cell = torch.tanh(mean_dir + self.dir_refine(yx).reshape(n, 2, g * g).transpose(1, 2))
         w_rows = w.transpose(1, 2)  # [n, 1, g*g]: sums over cells as matmuls (see mean_rows)
         d = torch.matmul(w_rows, d_cell)[:, 0]  # [n, 2]
         orientation = d / torch.sqrt((d * d).sum(dim=1, keepdim=True) + 1e-8)
-        k_cell = self.kappa_head(x).reshape(n, g * g)
+        k_cell = self.kappa_head(yx).reshape(n, g * g)
         kappa = torch.sigmoid(torch.matmul(w_rows, k_cell[:, :, None])[:, 0])
         if per_cell:
             return heat, orientation, kappa, {"d": d, "d_cell": d_cell, "k_cell": k_cell, "yaw_logits": yaw_logits,

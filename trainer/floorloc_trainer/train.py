@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from . import config as configs
+from . import world
 from .data import Batcher, build_pool, build_room_maps, frames_to_tensor
 from .losses import total_loss
 from .model import SLoFT
@@ -50,11 +51,11 @@ def forward(model: SLoFT, batch: dict, device) -> dict:
 
 
 def cached(cache_dir: Path | None, name: str, build):
-    """build() once per cache_dir/name (pickled, written atomically);
+    """build() once per cache_dir/name for this world version (pickled, written atomically);
     cache_dir None: always build."""
     if not cache_dir:
         return build()
-    path = cache_dir / name
+    path = cache_dir / f"w{world.WORLD_VERSION}-{name}"
     if path.exists():
         with open(path, "rb") as f:
             return pickle.load(f)
@@ -259,7 +260,7 @@ def main(argv=None):
                               "batch": args.batch_plans * args.frames_per_plan,
                               "train_minutes": round(train_seconds / 60, 1),
                               "data_minutes": round(gen_s / 60, 1),
-                              "data": f"synthetic world, train split: {args.floors} floors x {args.walks} "
+                              "data": f"synthetic world v{world.WORLD_VERSION}, train split: {args.floors} floors x {args.walks} "
                                       f"walks x 7 frames",
                               "args": vars(args)}}
             tmp = out / "last.pt.tmp"

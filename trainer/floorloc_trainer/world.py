@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import time
 
-from .world_core import (ROOM_TYPE_INDEX, ROOM_TYPES, SEGMENT_KINDS, SPLIT_BASES, SPLIT_SIZE, WALL, WINDOW, Floor,
+from .world_core import (ROOM_TYPE_INDEX, ROOM_TYPES, SEGMENT_KINDS, SPLIT_BASES, SPLIT_SIZE, WALL, WINDOW,
+                         WORLD_VERSION, Floor,
                          Furniture, Pose, Room, make_rng, vector_yaw, wrap_angle, yaw_vector)
 from .world_furniture import FURNITURE_KINDS
 from .world_layout import generate_floor, simple_floor
@@ -69,16 +70,41 @@ def benchmark(n_floors: int = 20, views_per_floor: int = 10, plan_px: int = 200)
     return out
 
 
+def view_openness(n_floors: int = 150, walks: int = 4, split: str = "train") -> dict:
+    """How far the walks' cameras see: per frame, the distance to the first
+    wall along the optical axis and the longest of five rays +-20 deg (what
+    the views of a pool look like; each floor's walks from its own rng)."""
+    import numpy as np
+
+    rays = np.radians([-20.0, -10.0, 0.0, 10.0, 20.0])
+    centre, longest = [], []
+    for s in split_seeds(split, n_floors):
+        f, rng = generate_floor(s), make_rng(s)
+        for _ in range(walks):
+            for p in sample_walk(f, rng, 7):
+                d = f.wall_distance(p.x, p.y, p.yaw + rays)
+                centre.append(d[2])
+                longest.append(d.max())
+    c, m = np.array(centre), np.array(longest)
+    return {"frames": len(c), "centre_median_m": float(np.median(c)), "centre_under_1_5m": float(np.mean(c < 1.5)),
+            "longest_over_3m": float(np.mean(m >= 3.0)), "longest_under_2m": float(np.mean(m < 2.0))}
+
+
 make_floor = generate_floor  # alias
 
 
 __all__ = [
     "ROOM_TYPES", "ROOM_TYPE_INDEX", "WALL", "WINDOW", "SEGMENT_KINDS", "FURNITURE_KINDS", "SPLIT_BASES",
-    "SPLIT_SIZE", "Room", "Furniture", "Floor", "Pose", "Plan", "PLAN_STYLES", "VIEW_LABELS",
+    "SPLIT_SIZE", "WORLD_VERSION", "Room", "Furniture", "Floor", "Pose", "Plan", "PLAN_STYLES", "VIEW_LABELS",
     "generate_floor", "make_floor", "simple_floor", "sample_pose", "sample_walk", "render_plan", "render_view", "draw_poses",
-    "split_seeds", "benchmark", "wrap_angle", "yaw_vector", "vector_yaw", "make_rng",
+    "split_seeds", "benchmark", "view_openness", "wrap_angle", "yaw_vector", "vector_yaw", "make_rng",
 ]
 
 if __name__ == "__main__":  # pragma: no cover
-    for k, v in benchmark().items():
-        print(f"{k}: {v:.1f}")
+    import sys
+
+    if sys.argv[1:2] == ["--openness"]:  # python -m floorloc_trainer.world --openness [FLOORS]
+        print(f"world v{WORLD_VERSION}:", view_openness(int(sys.argv[2]) if len(sys.argv) > 2 else 150))
+    else:
+        for k, v in benchmark().items():
+            print(f"{k}: {v:.1f}")

@@ -26,6 +26,10 @@ DOOR_MIN_OVERLAP_DM = 14  # a shared wall must be this long to hold a door
 
 SPLIT_BASES = {"train": 0, "val": 1_000_000, "test": 2_000_000}
 SPLIT_SIZE = 1_000_000
+# bumped whenever the same seed yields different floors, plans, views or walks; part of
+# every cached pool's name and of a bundle's training description
+# 2: walks look ahead along the path into open space (world_walk.open_yaw)
+WORLD_VERSION = 2
 
 
 def make_rng(seed: int) -> np.random.Generator:
@@ -169,6 +173,25 @@ class Floor:
         ly = -fa["sin"] * dx + fa["cos"] * dy
         inside = (np.abs(lx) < fa["half"][:, 0] + clearance) & (np.abs(ly) < fa["half"][:, 1] + clearance)
         return not bool(inside.any())
+
+    def wall_distance(self, x: float, y: float, yaw, max_m: float = 30.0) -> np.ndarray:
+        """Meters from (x, y) along each world yaw to the first wall or window
+        (door gaps let rays through; furniture does not stop them), capped at
+        max_m. Walls are axis-aligned segments, so this is exact."""
+        yaw = np.atleast_1d(np.asarray(yaw, float))
+        dx, dy = np.cos(yaw)[:, None], -np.sin(yaw)[:, None]
+        w = np.asarray(self.walls, float)
+        horiz = (w[:, 1] == w[:, 3])[None]
+        lo = np.where(horiz, np.minimum(w[:, 0], w[:, 2]), np.minimum(w[:, 1], w[:, 3]))
+        hi = np.where(horiz, np.maximum(w[:, 0], w[:, 2]), np.maximum(w[:, 1], w[:, 3]))
+        line = np.where(horiz, w[:, 1], w[:, 0])
+        o_n, d_n = np.where(horiz, y, x), np.where(horiz, dy, dx)  # across the wall
+        o_a, d_a = np.where(horiz, x, y), np.where(horiz, dx, dy)  # along it
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (line - o_n) / d_n
+        along = o_a + t * d_a
+        hit = (t > 1e-9) & (along >= lo - 1e-9) & (along <= hi + 1e-9) & np.isfinite(t)
+        return np.minimum(np.where(hit, t, np.inf).min(axis=1), max_m)
 
     def door_count(self, room: int) -> int:
         return int((self.door_rooms == room).any(1).sum()) if len(self.door_rooms) else 0

@@ -110,9 +110,45 @@ def _circle_cross(a, b, c, r):
     return a + d * min(max(t, 0.0), 1.0)
 
 
+# a walker's camera: it looks at where the path is LOOK_AHEAD_M of walking ahead (so it turns
+# before a corner, not after), plus a slowly varying head turn; a view whose
+# centre ray ends within OPEN_CENTRE_M of a wall, or none of whose rays
+# +-20 deg reaches OPEN_ANY_M, is turned (up to TURN_MAX) toward open space,
+# as a person holding a phone to find their way does not film the wall in
+# front of them
+LOOK_AHEAD_M = 1.5
+OPEN_CENTRE_M = 1.5
+OPEN_ANY_M = 2.5
+TURN_MAX = math.radians(90)
+_RAYS = np.radians([-20.0, -10.0, 0.0, 10.0, 20.0])
+_TURNS = np.radians(np.arange(-90.0, 90.1, 15.0))
+
+
+def open_yaw(floor: Floor, x: float, y: float, yaw: float) -> float:
+    """yaw if its view is open (see OPEN_CENTRE_M / OPEN_ANY_M), else the
+    nearest open turn of it within TURN_MAX, else the turn whose centre ray
+    reaches farthest."""
+    cand = yaw + _TURNS[np.argsort(np.abs(_TURNS), kind="stable")]
+    d = floor.wall_distance(x, y, (cand[:, None] + _RAYS[None]).reshape(-1)).reshape(len(cand), len(_RAYS))
+    ok = (d[:, 2] >= OPEN_CENTRE_M) & (d.max(1) >= OPEN_ANY_M)
+    k = int(np.argmax(ok)) if ok.any() else int(np.argmax(d[:, 2]))
+    return float(wrap_angle(cand[k]))
+
+
+def _point_at(path: list[np.ndarray], cur: np.ndarray, dist: float) -> np.ndarray | None:
+    """The point of path (from cur on) dist meters of walking ahead; None when it is shorter."""
+    if not path:
+        return None
+    arr = np.concatenate([cur[None], np.asarray(path)])
+    walked = np.cumsum(np.hypot(*np.diff(arr, axis=0).T))
+    hit = np.nonzero(walked >= dist)[0]
+    return arr[int(hit[0]) + 1] if len(hit) else None
+
+
 def sample_walk(floor: Floor, rng: np.random.Generator, n: int = 7) -> list[Pose]:
     """n poses (a sequence, n <= 7 for the model) along a walk: Euclidean steps of
-    0.3-0.8 m, gentle turns, sometimes through a door; the last pose is the target."""
+    0.3-0.8 m, gentle turns, sometimes through a door; the camera looks ahead
+    along the path into open space (see LOOK_AHEAD_M); the last pose is the target."""
     n = int(n)
     cam = None
     for _attempt in range(20):
@@ -120,18 +156,38 @@ def sample_walk(floor: Floor, rng: np.random.Generator, n: int = 7) -> list[Pose
         if cam is None:
             cam = _camera_params(rng)
         room = start.room_index
-        pos = np.array([start.x, start.y])
+        cur = np.array([start.x, start.y])
         dense: list[np.ndarray] = []
         poses: list[Pose] = []
         head = float(rng.normal(0.0, 0.2))
-        ok = True
         last_dir = None
-        cur = pos.copy()
         legs = 0
-        while len(poses) < n:
-            if not poses:
-                step_to = pos
+
+        def extend() -> bool:
+            """Appends the next leg to the dense path; False when none is found."""
+            nonlocal room, legs
+            tail = dense[-1] if dense else cur
+            before = dense[-2] if len(dense) >= 2 else (cur if dense else None)
+            if before is not None:
+                heading = float(vector_yaw(tail[0] - before[0], tail[1] - before[1]))
+            elif last_dir is not None:
+                heading = float(vector_yaw(last_dir[0], last_dir[1]))
             else:
+                heading = start.yaw
+            pts, room = _next_leg(floor, rng, room, tail, heading)
+            legs += 1
+            if pts is None or legs > 4 * n + 10:
+                return False
+            prev = tail
+            for p in pts:
+                m = max(2, int(np.hypot(*(p - prev)) / 0.02) + 1)
+                dense.extend(prev + (p - prev) * t for t in np.linspace(0, 1, m)[1:])
+                prev = p
+            return True
+
+        ok = True
+        while len(poses) < n:
+            if poses:
                 s = rng.uniform(0.3, 0.8)
                 step_to = None
                 while step_to is None:
@@ -145,41 +201,31 @@ def sample_walk(floor: Floor, rng: np.random.Generator, n: int = 7) -> list[Pose
                             step_to = _circle_cross(arr[i - 1] if i else cur, arr[i], cur, s)
                             dense = dense[i:]
                             break
-                    tail = dense[-1] if dense else cur
-                    before = dense[-2] if len(dense) >= 2 else (cur if dense else None)
-                    if before is not None:
-                        heading = float(vector_yaw(tail[0] - before[0], tail[1] - before[1]))
-                    elif last_dir is not None:
-                        heading = float(vector_yaw(last_dir[0], last_dir[1]))
-                    else:
-                        heading = start.yaw
-                    pts, room = _next_leg(floor, rng, room, tail, heading)
-                    legs += 1
-                    if pts is None or legs > 4 * n + 10:
+                    if not extend():
                         ok = False
                         break
-                    prev = tail
-                    for p in pts:
-                        m = max(2, int(np.hypot(*(p - prev)) / 0.02) + 1)
-                        dense.extend(prev + (p - prev) * t for t in np.linspace(0, 1, m)[1:])
-                        prev = p
                 if not ok:
                     break
                 last_dir = step_to - cur
-            if last_dir is None:
-                motion = start.yaw
+                cur = np.asarray(step_to, float)
+            # where the path is LOOK_AHEAD_M ahead (the next leg drawn if need be)
+            ahead = _point_at(dense, cur, LOOK_AHEAD_M)
+            while ahead is None and len(poses) < n - 1 and legs <= 4 * n + 10 and extend():
+                ahead = _point_at(dense, cur, LOOK_AHEAD_M)
+            if ahead is not None:
+                gaze = float(vector_yaw(ahead[0] - cur[0], ahead[1] - cur[1]))
+            elif last_dir is not None:
+                gaze = float(vector_yaw(last_dir[0], last_dir[1]))
             else:
-                motion = float(vector_yaw(last_dir[0], last_dir[1]))
+                gaze = start.yaw
             head = float(np.clip(0.6 * head + rng.normal(0.0, 0.25), -0.6, 0.6))
-            cur = np.asarray(step_to, float)
-            poses.append(Pose(float(cur[0]), float(cur[1]), wrap_angle(motion + head),
+            yaw = open_yaw(floor, float(cur[0]), float(cur[1]), gaze + head)
+            poses.append(Pose(float(cur[0]), float(cur[1]), yaw,
                               cam_height=cam["cam_height"], hfov_deg=cam["hfov_deg"],
                               pitch_deg=float(np.clip(cam["pitch_deg"] + rng.normal(0, 1.5), -8, 8)),
                               roll_deg=float(np.clip(cam["roll_deg"] + rng.normal(0, 1.0), -5, 5)),
                               room_index=int(floor.room_at(cur[0], cur[1]))))
         if ok:
-            if len(poses) > 1:  # the first pose looks where the walk goes
-                poses[0].yaw = wrap_angle(vector_yaw(*(poses[1].xy - poses[0].xy)) + float(rng.normal(0, 0.2)))
             return poses
         cam = None
     raise RuntimeError("no walk found")  # pragma: no cover

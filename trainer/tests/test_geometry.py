@@ -1,6 +1,7 @@
 """The geometric match's targets and its scoring: ray casts measure what they
 should, they follow the plan augmentation, the view-side target agrees with
 the renderer, and the model's expanded squared distance is the direct one."""
+import dataclasses
 import math
 
 import numpy as np
@@ -50,8 +51,7 @@ def test_view_targets_agree_with_the_rendered_centre_column():
     poses = world.sample_walk(floor, rng, 7)
     checked = 0
     for pose in poses:
-        if abs(pose.pitch_deg) > 3 or abs(pose.roll_deg) > 3:
-            continue
+        pose = dataclasses.replace(pose, pitch_deg=0.0, roll_deg=0.0)  # a level camera: the centre column is the ray
         _, info = world.render_view(floor, pose, 160, 120, return_info=True)
         col = info["depth"][:, 80]
         far = float(col[np.isfinite(col)].max())  # the wall behind any furniture at the centre column
@@ -61,7 +61,7 @@ def test_view_targets_agree_with_the_rendered_centre_column():
         centre = math.exp(float(d[0, geometry.VIEW_OFFSETS.index(0)]))
         assert abs(centre - far) < 0.1 * far + 0.15, (centre, far)
         checked += 1
-    assert checked >= 2
+    assert checked == len(poses)
 
 
 def test_plan_targets_follow_the_plan_augmentation():

@@ -66,7 +66,7 @@ def test_paper_config_is_the_paper_size():
     assert 8e6 < count_params(m.aggregator) < 10e6  # ~9M as in the paper
 
 
-@pytest.mark.parametrize("name", ["tiny", "tiny-geo"])
+@pytest.mark.parametrize("name", ["tiny", "tiny-geo", "tiny-yawctx"])
 def test_shared_floorplan_training_path_equals_the_exported_path(name):
     cfg = config.get(name)
     m = SLoFT(cfg).eval()
@@ -77,6 +77,21 @@ def test_shared_floorplan_training_path_equals_the_exported_path(name):
         b = m.fusion(img, plans, repeat=3)
     for x, y in zip(a, b):
         assert torch.allclose(x, y, atol=1e-5)
+
+
+def test_yaw_context_reaches_cells_away():
+    """With yaw_context each cell's orientation reads the plan grid 15 cells
+    around it (dilations 1, 2, 4, 8), where tiny's two 3x3 blocks see 2."""
+    cfg = config.get("tiny-yawctx")
+    m = SLoFT(cfg).eval()
+    g = cfg.floorplan.grid
+    c = g // 2
+    x = torch.randn(1, cfg.head_channels, g, g, requires_grad=True)
+    m.fusion.yaw_ctx(x)[0, :, c, c].sum().backward()
+    reach = x.grad[0].abs().sum(dim=0)
+    assert reach[c, c + 15] > 0 and reach[c - 15, c] > 0
+    assert reach[c, c + 16] == 0 and reach[c + 16, c] == 0
+    assert SLoFT(config.tiny()).fusion.yaw_ctx is None
 
 
 def test_folded_attention_equals_standard_attention():

@@ -15,6 +15,7 @@ except ImportError:  # run from a checkout without installing the package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from floorloc_trainer import world as W  # noqa: E402
+from floorloc_trainer import world_walk as WW  # noqa: E402
 
 SEEDS = list(range(12))
 
@@ -140,6 +141,7 @@ def test_poses_inside_rooms(floors):
 def test_walks(floors):
     rng = W.make_rng(2)
     crossed = 0
+    dyaw, centre = [], []
     for f in floors.values():
         for _ in range(3):
             walk = W.sample_walk(f, rng, 7)
@@ -151,14 +153,36 @@ def test_walks(floors):
                 assert f.room_at(p.x, p.y) >= 0 and f.point_free(p.x, p.y, 0.1)
                 assert p.room_index == f.room_at(p.x, p.y)
             assert len({(p.cam_height, p.hfov_deg) for p in walk}) == 1
-            # the camera looks roughly along the walking direction
-            motion = W.vector_yaw(*np.diff(xy, axis=0).T)
-            dyaw = np.abs(W.wrap_angle(np.array([p.yaw for p in walk[1:]]) - motion))
-            assert (dyaw <= 0.6 + 1e-9).all()
+            # the camera looks where the walk goes next ...
+            ahead = W.vector_yaw(*np.diff(xy, axis=0).T)
+            dyaw.extend(np.abs(W.wrap_angle(np.array([p.yaw for p in walk[:-1]]) - ahead)))
+            # ... and into open space, not at a wall in front of it
+            for p in walk:
+                centre.append(f.wall_distance(p.x, p.y, p.yaw)[0])
             crossed += len({p.room_index for p in walk}) > 1
     assert crossed > 0
+    dyaw, centre = np.degrees(dyaw), np.array(centre)
+    assert np.median(dyaw) < 30 and np.mean(dyaw <= 60) >= 0.85, np.percentile(dyaw, [50, 80, 90])
+    assert np.mean(centre >= WW.OPEN_CENTRE_M) >= 0.97, np.sort(centre)[:10]
     assert [(p.x, p.y, p.yaw) for p in W.sample_walk(floors[3], W.make_rng(5), 5)] == \
         [(p.x, p.y, p.yaw) for p in W.sample_walk(floors[3], W.make_rng(5), 5)]
+
+
+def test_wall_distance_in_a_closed_room():
+    f = W.simple_floor(4.0, 3.0)  # walls at x = 0, 4 and y = 0, 3 (y down)
+    east, north, west, south = 0.0, math.pi / 2, math.pi, -math.pi / 2
+    d = f.wall_distance(1.0, 1.0, [east, north, west, south, math.pi / 4])
+    np.testing.assert_allclose(d, [3.0, 1.0, 1.0, 2.0, math.sqrt(2.0)], atol=1e-9)
+    assert f.wall_distance(1.0, 1.0, east, max_m=2.0)[0] == 2.0
+
+
+def test_open_yaw_turns_away_from_a_near_wall():
+    f = W.simple_floor(6.0, 6.0)
+    # 0.5 m from the east wall, facing it: turned toward the room
+    yaw = WW.open_yaw(f, 5.5, 3.0, 0.0)
+    assert abs(yaw) >= math.radians(60) and f.wall_distance(5.5, 3.0, yaw)[0] >= WW.OPEN_CENTRE_M
+    # facing into the room: left alone
+    assert WW.open_yaw(f, 5.5, 3.0, math.pi) == pytest.approx(math.pi)
 
 
 def test_splits_are_disjoint():
