@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduces models/sloft-tiny/ from nothing: generate the synthetic world,
 # train (seed 0), evaluate on the test floors, export with fixtures.
-# About 80 minutes on 2 CPU cores (training ~66 of them); deterministic up to
+# About 60 minutes on 2 CPU cores (training ~54 of them); deterministic up to
 # floating-point noise.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -3,9 +3,10 @@
 # release server on a private port and data dir, registers
 # examples/demo/floorplan.png, then runs floorloc-loadtest:
 #   unary / stream SINGLE / stream SEQUENCE at concurrency 1 (p50 per frame,
-#   sequence vs single cost), unary at concurrency 4 (frames/s), and an open
-#   loop at 10x the concurrency-4 rate (refusal latency, p99 of what is
-#   taken, RSS before and after).
+#   sequence vs single cost, also in five alternating pairs of short runs),
+#   unary at concurrency 4 (frames/s), and an open loop at 10x the
+#   concurrency-4 rate (refusal latency, p99 of what is taken, RSS before
+#   and after).
 # Server flags come from the environment (FLOORLOC_WORKERS, FLOORLOC_MAX_BATCH,
 # FLOORLOC_QUEUE_CAPACITY, ...). Results: one JSON per case in $OUT_DIR.
 #   scripts/measure-service.sh [OUT_DIR] [BUNDLE]
@@ -36,6 +37,12 @@ echo "server up (pid $server, RSS $(rss) KiB)"
 lt --mode unary --concurrency 1 --requests "$n" --warmup 20 >"$out/unary_c1.json"
 lt --mode stream --concurrency 1 --requests "$n" --warmup 20 >"$out/stream_c1.json"
 lt --mode sequence --concurrency 1 --requests "$n" --warmup 20 >"$out/sequence_c1.json"
+# the same two modes in alternating short runs, so that the host's slow and
+# fast periods fall on both: the SEQUENCE / SINGLE ratio per pair
+for i in 1 2 3 4 5; do
+  lt --mode stream --concurrency 1 --requests 60 --warmup 10 >"$out/pair_stream_$i.json"
+  lt --mode sequence --concurrency 1 --requests 60 --warmup 10 >"$out/pair_sequence_$i.json"
+done
 lt --mode unary --concurrency 4 --duration 15s --warmup 20 >"$out/unary_c4.json"
 sustainable=$(.venv/bin/python -c "import json;print(json.load(open('$out/unary_c4.json'))['ok_rate'])")
 rate=$(.venv/bin/python -c "print(round(10 * $sustainable, 1))")

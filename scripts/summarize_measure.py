@@ -23,6 +23,11 @@ for name in ["unary_c1", "stream_c1", "sequence_c1", "unary_c4", "overload", "un
     print(line(name, load(name)))
 single, seq = load("stream_c1"), load("sequence_c1")
 print(f"sequence / single p50: {seq['latency_ms']['p50'] / single['latency_ms']['p50']:.2f}")
+pairs = sorted(load(f"pair_sequence_{i}")["latency_ms"]["p50"] / load(f"pair_stream_{i}")["latency_ms"]["p50"]
+               for i in range(1, 6) if (d / f"pair_stream_{i}.json").exists())
+if pairs:
+    print(f"sequence / single p50, {len(pairs)} alternating pairs of 60 frames: median {pairs[len(pairs) // 2]:.2f} "
+          f"(range {pairs[0]:.2f}-{pairs[-1]:.2f})")
 ov, rss = load("overload"), load("rss")
 err = ov.get("error_latency_ms") or {}
 print(f"overload at {rss['overload_rate']} req/s offered: refusals p50 {err.get('p50', 0):.2f} ms, "

@@ -333,13 +333,15 @@ impl Engine for TractEngine {
             })?
             .plan(frames.len())?;
         let (k, c) = (self.spec.image_tokens, self.spec.dim);
-        let mut data = Vec::with_capacity(frames.len() * k * c);
+        let mut held = Vec::with_capacity(frames.len());
         for f in frames {
-            expect_len(stage.name, "a frame's image_tokens", f.data().len(), k * c)?;
-            data.extend_from_slice(f.data());
+            expect_len(stage.name, "a frame's image_tokens", f.rows * f.dim, k * c)?;
+            held.push(f.value());
         }
-        let input = tensor(stage.name, &[1, frames.len(), k, c], &data)?;
-        tokens(stage.name, "image_tokens", k, c, stage.run(tvec![input])?)
+        // the frames' [1, k, c] tensors side by side: [frames, k, c] (one copy), then [1, frames, k, c]
+        let mut input = Tensor::stack_tensors(0, &held).map_err(|e| EngineError::stage(stage.name, e))?;
+        input.insert_axis(0).map_err(|e| EngineError::stage(stage.name, e))?;
+        tokens(stage.name, "image_tokens", k, c, stage.run(tvec![input.into()])?)
     }
 
     fn fuse(&self, pairs: &[(&Tokens, &Tokens)]) -> Result<Vec<FusionOutput>, EngineError> {
