@@ -38,10 +38,14 @@ lt --mode unary --concurrency 1 --requests "$n" --warmup 20 >"$out/unary_c1.json
 lt --mode stream --concurrency 1 --requests "$n" --warmup 20 >"$out/stream_c1.json"
 lt --mode sequence --concurrency 1 --requests "$n" --warmup 20 >"$out/sequence_c1.json"
 # the same two modes in alternating short runs, so that the host's slow and
-# fast periods fall on both: the SEQUENCE / SINGLE ratio per pair
+# fast periods fall on both: the SEQUENCE / SINGLE ratio per pair (the order
+# flips every pair, so a steady drift does not favour one mode)
 for i in 1 2 3 4 5; do
-  lt --mode stream --concurrency 1 --requests 60 --warmup 10 >"$out/pair_stream_$i.json"
-  lt --mode sequence --concurrency 1 --requests 60 --warmup 10 >"$out/pair_sequence_$i.json"
+  modes="stream sequence"
+  if [ $((i % 2)) -eq 0 ]; then modes="sequence stream"; fi
+  for m in $modes; do
+    lt --mode "$m" --concurrency 1 --requests 60 --warmup 10 >"$out/pair_${m}_$i.json"
+  done
 done
 lt --mode unary --concurrency 4 --duration 15s --warmup 20 >"$out/unary_c4.json"
 sustainable=$(.venv/bin/python -c "import json;print(json.load(open('$out/unary_c4.json'))['ok_rate'])")

@@ -1,6 +1,7 @@
 """Prints the issue-4 figures from the JSON files scripts/measure-service.sh wrote."""
 
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -24,9 +25,10 @@ for name in ["unary_c1", "stream_c1", "sequence_c1", "unary_c4", "overload", "un
 single, seq = load("stream_c1"), load("sequence_c1")
 print(f"sequence / single p50: {seq['latency_ms']['p50'] / single['latency_ms']['p50']:.2f}")
 pairs = sorted(load(f"pair_sequence_{i}")["latency_ms"]["p50"] / load(f"pair_stream_{i}")["latency_ms"]["p50"]
-               for i in range(1, 6) if (d / f"pair_stream_{i}.json").exists())
+               for i in range(1, 6)
+               if (d / f"pair_stream_{i}.json").exists() and (d / f"pair_sequence_{i}.json").exists())
 if pairs:
-    print(f"sequence / single p50, {len(pairs)} alternating pairs of 60 frames: median {pairs[len(pairs) // 2]:.2f} "
+    print(f"sequence / single p50, {len(pairs)} alternating pairs of 60 frames: median {statistics.median(pairs):.2f} "
           f"(range {pairs[0]:.2f}-{pairs[-1]:.2f})")
 ov, rss = load("overload"), load("rss")
 err = ov.get("error_latency_ms") or {}

@@ -212,4 +212,11 @@ fn the_aggregator_takes_every_frame_count_up_to_its_maximum() {
         let err = engine.aggregate(frames).unwrap_err().to_string();
         assert!(err.contains(&format!("takes 1 to {} frames", spec.max_frames)), "{err}");
     }
+    // tokens go in as they are held: the same count in another shape is refused, not reshaped
+    let reshaped = Tokens::new(k / 2, 2 * c, tokens[0].data().to_vec());
+    let err = engine.aggregate(&[&reshaped]).unwrap_err().to_string();
+    assert!(err.contains(&format!("expected {k} x {c}")), "{err}");
+    let plan = Tokens::new(spec.floorplan_tokens, spec.floorplan_dim, fx.tensor("floorplan_tokens").1);
+    let err = engine.fuse(&[(&reshaped, &plan)]).unwrap_err().to_string();
+    assert!(err.contains(&format!("expected {k} x {c}")), "{err}");
 }

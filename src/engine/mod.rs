@@ -49,7 +49,8 @@ pub struct Tokens {
 }
 
 impl Tokens {
-    /// Tokens from their floats (copied once into the engine's tensor).
+    /// Tokens from their floats (copied once into the engine's aligned
+    /// tensor). Panics when `data` is not `rows x dim` floats.
     pub fn new(rows: usize, dim: usize, data: Vec<f32>) -> Self {
         assert_eq!(rows * dim, data.len(), "tokens: {rows} x {dim} is not {} floats", data.len());
         let tensor = Tensor::from_shape(&[1, rows, dim], &data).expect("the shape was checked");

@@ -290,6 +290,19 @@ fn tokens(name: &'static str, what: &str, rows: usize, dim: usize, out: Vec<TVal
     Tokens::from_value(rows, dim, value).map_err(|reason| EngineError::stage(name, format!("{what}: {reason}")))
 }
 
+/// Tokens go into a stage as they are held ([1, rows, dim]), so their
+/// shape, not only their count, must be the stage's.
+fn expect_shape(name: &'static str, what: &str, t: &Tokens, rows: usize, dim: usize) -> Result<(), EngineError> {
+    if (t.rows, t.dim) == (rows, dim) {
+        Ok(())
+    } else {
+        Err(EngineError::Stage {
+            stage: name,
+            reason: format!("{what} are {} x {}, expected {rows} x {dim}", t.rows, t.dim),
+        })
+    }
+}
+
 fn expect_len(name: &'static str, what: &str, got: usize, want: usize) -> Result<(), EngineError> {
     if got == want {
         Ok(())
@@ -335,7 +348,7 @@ impl Engine for TractEngine {
         let (k, c) = (self.spec.image_tokens, self.spec.dim);
         let mut held = Vec::with_capacity(frames.len());
         for f in frames {
-            expect_len(stage.name, "a frame's image_tokens", f.rows * f.dim, k * c)?;
+            expect_shape(stage.name, "a frame's image_tokens", f, k, c)?;
             held.push(f.value());
         }
         // the frames' [1, k, c] tensors side by side: [frames, k, c] (one copy), then [1, frames, k, c]
@@ -353,8 +366,8 @@ impl Engine for TractEngine {
             .iter()
             .map(|(image, plan)| {
                 // the cached tokens go in as they are held (`Tokens::value`), not copied
-                expect_len(name, "image_tokens", image.rows * image.dim, ki * c)?;
-                expect_len(name, "floorplan_tokens", plan.rows * plan.dim, kf * cf)?;
+                expect_shape(name, "image_tokens", image, ki, c)?;
+                expect_shape(name, "floorplan_tokens", plan, kf, cf)?;
                 let out = self.fusion.run(tvec![image.value(), plan.value()])?;
                 let heatmap = floats(name, &out[0])?;
                 expect_len(name, "heatmap", heatmap.len(), h * h)?;

@@ -61,7 +61,7 @@ class ModelConfig:
     walls_width: int = 32
     walls_sharpen: float = 3.0  # the wall logits are scaled by this before the march
     # dilations of 3x3 conv blocks (yaw_context_channels wide) that only the
-    # orientation heads read: each cell's yaw then sees the plan ~sum(2 d) cells around it
+    # orientation heads read: each cell's yaw then sees 1 + 2 sum(d) cells of the grid across
     yaw_context: tuple[int, ...] = ()
     yaw_context_channels: int = 16
     # name of the generated data (pools, room maps) this configuration trains on:
@@ -147,7 +147,7 @@ def tiny_walls() -> ModelConfig:
 
 def tiny_yaw_context() -> ModelConfig:
     """`tiny` whose orientation heads also read dilated blocks over the plan
-    around each cell (receptive field 31 cells instead of 5)."""
+    around each cell (the blocks span 31 cells across; tiny's own two 3x3 blocks 5)."""
     from dataclasses import replace
 
     return replace(tiny(), name="sloft-tiny-yawctx", data="sloft-tiny", yaw_context=(1, 2, 4, 8))

@@ -75,6 +75,7 @@ def load_or_build_rooms(split: str, floors: int, cfg, cache_dir: Path | None) ->
 def load_or_build_geometry(split: str, floors: int, walks: int, pool, cfg, cache_dir: Path | None) -> dict:
     from .geometry import build_targets
 
+    # "v2": the second format of the ray-cast targets (the world's version is cached()'s prefix)
     return cached(cache_dir, f"geometry-v2-{cfg.data_name}-{split}-{floors}x{walks}.pkl",
                   lambda: build_targets(split, pool, cfg))
 

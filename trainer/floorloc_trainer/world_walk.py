@@ -120,14 +120,19 @@ LOOK_AHEAD_M = 1.5
 OPEN_CENTRE_M = 1.5
 OPEN_ANY_M = 2.5
 TURN_MAX = math.radians(90)
+TURN_STEP = math.radians(15)
 _RAYS = np.radians([-20.0, -10.0, 0.0, 10.0, 20.0])
-_TURNS = np.radians(np.arange(-90.0, 90.1, 15.0))
+_TURNS = np.arange(-round(TURN_MAX / TURN_STEP), round(TURN_MAX / TURN_STEP) + 1) * TURN_STEP
 
 
 def open_yaw(floor: Floor, x: float, y: float, yaw: float) -> float:
     """yaw if its view is open (see OPEN_CENTRE_M / OPEN_ANY_M), else the
-    nearest open turn of it within TURN_MAX, else the turn whose centre ray
-    reaches farthest."""
+    nearest open turn of it within TURN_MAX (TURN_STEP apart), else the turn
+    whose centre ray reaches farthest (which may still miss the criteria:
+    1.1 % of the 4,200 frames of 150 training floors' walks do). Only walls count; furniture does not
+    stop the rays. Known bias, kept in world version 2: where turns of
+    either sign are open, the clockwise one (negative) is taken, because
+    the candidates are tried in the order -15, +15, -30, ... deg."""
     cand = yaw + _TURNS[np.argsort(np.abs(_TURNS), kind="stable")]
     d = floor.wall_distance(x, y, (cand[:, None] + _RAYS[None]).reshape(-1)).reshape(len(cand), len(_RAYS))
     ok = (d[:, 2] >= OPEN_CENTRE_M) & (d.max(1) >= OPEN_ANY_M)
