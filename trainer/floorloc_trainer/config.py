@@ -153,8 +153,8 @@ def tiny_yaw_context() -> ModelConfig:
     return replace(tiny(), name="sloft-tiny-yawctx", data="sloft-tiny", yaw_context=(1, 2, 4, 8))
 
 
-CONFIGS = {"paper": paper, "tiny-yawctx": tiny_yaw_context, "tiny": tiny, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
-           "tiny-walls": tiny_walls}
+CONFIGS = {"paper": paper, "tiny": tiny, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
+           "tiny-walls": tiny_walls, "tiny-yawctx": tiny_yaw_context}
 
 
 def get(name: str) -> ModelConfig:

@@ -261,8 +261,8 @@ def main(argv=None):
                               "batch": args.batch_plans * args.frames_per_plan,
                               "train_minutes": round(train_seconds / 60, 1),
                               "data_minutes": round(gen_s / 60, 1),
-                              "data": f"synthetic world v{world.WORLD_VERSION}, train split: {args.floors} floors x {args.walks} "
-                                      f"walks x 7 frames",
+                              "data": f"synthetic world v{world.WORLD_VERSION}, train split: "
+                                      f"{args.floors} floors x {args.walks} walks x 7 frames",
                               "args": vars(args)}}
             tmp = out / "last.pt.tmp"
             torch.save(state, tmp)

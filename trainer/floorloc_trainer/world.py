@@ -19,8 +19,7 @@ from __future__ import annotations
 import time
 
 from .world_core import (ROOM_TYPE_INDEX, ROOM_TYPES, SEGMENT_KINDS, SPLIT_BASES, SPLIT_SIZE, WALL, WINDOW,
-                         WORLD_VERSION, Floor,
-                         Furniture, Pose, Room, make_rng, vector_yaw, wrap_angle, yaw_vector)
+                         WORLD_VERSION, Floor, Furniture, Pose, Room, make_rng, vector_yaw, wrap_angle, yaw_vector)
 from .world_furniture import FURNITURE_KINDS
 from .world_layout import generate_floor, simple_floor
 from .world_plan import PLAN_STYLES, Plan, draw_poses, render_plan
@@ -76,13 +75,14 @@ def view_openness(n_floors: int = 150, walks: int = 4, split: str = "train") -> 
     the views of a pool look like; each floor's walks from its own rng)."""
     import numpy as np
 
-    rays = np.radians([-20.0, -10.0, 0.0, 10.0, 20.0])
+    from .world_walk import VIEW_RAYS
+
     centre, longest = [], []
     for s in split_seeds(split, n_floors):
         f, rng = generate_floor(s), make_rng(s)
         for _ in range(walks):
             for p in sample_walk(f, rng, 7):
-                d = f.wall_distance(p.x, p.y, p.yaw + rays)
+                d = f.wall_distance(p.x, p.y, p.yaw + VIEW_RAYS)
                 centre.append(d[2])
                 longest.append(d.max())
     c, m = np.array(centre), np.array(longest)

@@ -180,11 +180,15 @@ class Floor:
         max_m. Walls are axis-aligned segments, so this is exact."""
         yaw = np.atleast_1d(np.asarray(yaw, float))
         dx, dy = np.cos(yaw)[:, None], -np.sin(yaw)[:, None]
-        w = np.asarray(self.walls, float)
-        horiz = (w[:, 1] == w[:, 3])[None]
-        lo = np.where(horiz, np.minimum(w[:, 0], w[:, 2]), np.minimum(w[:, 1], w[:, 3]))
-        hi = np.where(horiz, np.maximum(w[:, 0], w[:, 2]), np.maximum(w[:, 1], w[:, 3]))
-        line = np.where(horiz, w[:, 1], w[:, 0])
+        seg = self.cache.get("wall_segments")
+        if seg is None:  # per wall: horizontal?, extent along it, its line (cached like the furniture)
+            w = np.asarray(self.walls, float)
+            horiz = (w[:, 1] == w[:, 3])[None]
+            seg = (horiz, np.where(horiz, np.minimum(w[:, 0], w[:, 2]), np.minimum(w[:, 1], w[:, 3])),
+                   np.where(horiz, np.maximum(w[:, 0], w[:, 2]), np.maximum(w[:, 1], w[:, 3])),
+                   np.where(horiz, w[:, 1], w[:, 0]))
+            self.cache["wall_segments"] = seg
+        horiz, lo, hi, line = seg
         o_n, d_n = np.where(horiz, y, x), np.where(horiz, dy, dx)  # across the wall
         o_a, d_a = np.where(horiz, x, y), np.where(horiz, dx, dy)  # along it
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -121,7 +121,7 @@ OPEN_CENTRE_M = 1.5
 OPEN_ANY_M = 2.5
 TURN_MAX = math.radians(90)
 TURN_STEP = math.radians(15)
-_RAYS = np.radians([-20.0, -10.0, 0.0, 10.0, 20.0])
+VIEW_RAYS = np.radians([-20.0, -10.0, 0.0, 10.0, 20.0])  # a view's rays, its centre at index 2
 _TURNS = np.arange(-round(TURN_MAX / TURN_STEP), round(TURN_MAX / TURN_STEP) + 1) * TURN_STEP
 
 
@@ -129,12 +129,12 @@ def open_yaw(floor: Floor, x: float, y: float, yaw: float) -> float:
     """yaw if its view is open (see OPEN_CENTRE_M / OPEN_ANY_M), else the
     nearest open turn of it within TURN_MAX (TURN_STEP apart), else the turn
     whose centre ray reaches farthest (which may still miss the criteria:
-    1.1 % of the 4,200 frames of 150 training floors' walks do). Only walls count; furniture does not
-    stop the rays. Known bias, kept in world version 2: where turns of
+    1.1 % of the 4,200 frames of 150 training floors' walks do). Only walls
+    count; furniture does not stop the rays. Known bias, kept in world version 2: where turns of
     either sign are open, the clockwise one (negative) is taken, because
     the candidates are tried in the order -15, +15, -30, ... deg."""
     cand = yaw + _TURNS[np.argsort(np.abs(_TURNS), kind="stable")]
-    d = floor.wall_distance(x, y, (cand[:, None] + _RAYS[None]).reshape(-1)).reshape(len(cand), len(_RAYS))
+    d = floor.wall_distance(x, y, (cand[:, None] + VIEW_RAYS[None]).reshape(-1)).reshape(len(cand), len(VIEW_RAYS))
     ok = (d[:, 2] >= OPEN_CENTRE_M) & (d.max(1) >= OPEN_ANY_M)
     k = int(np.argmax(ok)) if ok.any() else int(np.argmax(d[:, 2]))
     return float(wrap_angle(cand[k]))
@@ -167,6 +167,7 @@ def sample_walk(floor: Floor, rng: np.random.Generator, n: int = 7) -> list[Pose
         head = float(rng.normal(0.0, 0.2))
         last_dir = None
         legs = 0
+        max_legs = 4 * n + 10
 
         def extend() -> bool:
             """Appends the next leg to the dense path; False when none is found."""
@@ -181,7 +182,7 @@ def sample_walk(floor: Floor, rng: np.random.Generator, n: int = 7) -> list[Pose
                 heading = start.yaw
             pts, room = _next_leg(floor, rng, room, tail, heading)
             legs += 1
-            if pts is None or legs > 4 * n + 10:
+            if pts is None or legs > max_legs:
                 return False
             prev = tail
             for p in pts:
@@ -215,7 +216,7 @@ def sample_walk(floor: Floor, rng: np.random.Generator, n: int = 7) -> list[Pose
                 cur = np.asarray(step_to, float)
             # where the path is LOOK_AHEAD_M ahead (the next leg drawn if need be)
             ahead = _point_at(dense, cur, LOOK_AHEAD_M)
-            while ahead is None and len(poses) < n - 1 and legs <= 4 * n + 10 and extend():
+            while ahead is None and len(poses) < n - 1 and legs <= max_legs and extend():
                 ahead = _point_at(dense, cur, LOOK_AHEAD_M)
             if ahead is not None:
                 gaze = float(vector_yaw(ahead[0] - cur[0], ahead[1] - cur[1]))
