@@ -62,6 +62,15 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_QUEUE_CAPACITY", default_value_t = 2)]
     pub queue_capacity: usize,
 
+    /// After a request finds every worker and queue place taken, for this
+    /// many milliseconds only frames that a worker can start at once are
+    /// taken (the rest are refused as at capacity): under sustained overload
+    /// the queue only adds its wait to every accepted frame. The hold is
+    /// renewed only by running full again, so streams within capacity keep
+    /// the queue. 0 turns shedding off.
+    #[arg(long, env = "FLOORLOC_SHED_MS", default_value_t = 1000)]
+    pub shed_ms: u64,
+
     /// Nice steps added to the inference threads and the intra-op pool's
     /// (Linux, 0..=19; capped at nice 19). They can fill every core; a
     /// lower priority lets the threads that answer refusals, health checks
@@ -260,6 +269,7 @@ mod tests {
         assert_eq!(c.listen.to_string(), "127.0.0.1:50051");
         assert_eq!(c.metrics_listen.to_string(), "127.0.0.1:9464");
         assert_eq!(c.queue_capacity, 2);
+        assert_eq!(c.shed_ms, 1000);
         assert_eq!(c.intra_op_threads, 1);
         assert_eq!(c.worker_niceness, 5);
         assert!(c.preload_tokens);

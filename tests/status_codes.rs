@@ -13,8 +13,13 @@ use futures_util::StreamExt;
 use tonic::{Code, Request};
 
 async fn server(dir: &std::path::Path) -> (TestServer, std::sync::Arc<common::fake::Gate>) {
+    server_shedding(dir, 1000).await
+}
+
+async fn server_shedding(dir: &std::path::Path, shed_ms: u64) -> (TestServer, std::sync::Arc<common::fake::Gate>) {
     let (engine, gate) = FakeEngine::new();
     let mut config = data_config("unused".into(), dir);
+    config.shed_ms = shed_ms;
     config.workers = Some(1);
     config.queue_capacity = 1;
     config.max_frame_mib = 1;
@@ -159,7 +164,9 @@ async fn a_full_queue_answers_resource_exhausted_at_once() {
         calls.push(async move { loc.localize(localize(png(16, 16, [5, 5, 5]))).await });
     }
     // Exactly two are admitted (and held at the gate); four are refused
-    // while the gate is still closed, so none of them waited.
+    // while the gate is still closed, so none of them waited. The first
+    // refusal finds every place taken; those after it may be the shedding
+    // that follows.
     let mut refused = 0;
     while refused < 4 {
         let err = calls.next().await.unwrap().unwrap_err();
@@ -167,11 +174,64 @@ async fn a_full_queue_answers_resource_exhausted_at_once() {
         assert!(err.message().contains("retry"), "{}", err.message());
         refused += 1;
     }
-    assert!(server.metric("floorloc_inference_rejected_total{reason=\"overloaded\"}").await >= 4.0);
+    let full = server.metric("floorloc_inference_rejected_total{reason=\"overloaded\"}").await;
+    let shed = server.metric("floorloc_inference_rejected_total{reason=\"shedding\"}").await;
+    assert!(full >= 1.0 && full + shed >= 4.0, "overloaded {full}, shedding {shed}");
     drop(closed);
     while let Some(done) = calls.next().await {
         assert_eq!(done.unwrap().into_inner().frames_used, 1);
     }
+    server.stop().await;
+}
+
+async fn until(what: &str, mut done: impl AsyncFnMut() -> bool) {
+    for _ in 0..400 {
+        if done().await {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    panic!("timed out waiting until {what}");
+}
+
+#[tokio::test]
+async fn after_running_full_only_frames_a_worker_can_start_are_taken_for_the_hold() {
+    let dir = tempfile::tempdir().unwrap();
+    let hold = Duration::from_millis(3000);
+    let (server, gate) = server_shedding(dir.path(), hold.as_millis() as u64).await; // 1 worker + 1 queued
+    let mut fp = server.floorplans().await;
+    fp.put_floorplan(put(png(64, 64, [9, 9, 9]), 10.0)).await.unwrap();
+    let frame = || localize(png(16, 16, [5, 5, 5]));
+    // Run full: one frame at the worker, one queued, the third refused.
+    let closed = gate.close();
+    let mut calls = futures_util::stream::FuturesUnordered::new();
+    for _ in 0..3 {
+        let mut loc = server.localization().await;
+        calls.push(async move { loc.localize(frame()).await });
+    }
+    assert_eq!(calls.next().await.unwrap().unwrap_err().code(), Code::ResourceExhausted);
+    let ran_full = std::time::Instant::now();
+    drop(closed);
+    while let Some(done) = calls.next().await {
+        assert!(done.is_ok());
+    }
+    // Within the hold: with the worker busy, a frame that would wait is refused.
+    let closed = gate.close();
+    let mut loc = server.localization().await;
+    let running = tokio::spawn(async move { loc.localize(frame()).await });
+    until("a frame is at the worker", async || gate.inside() == 1).await;
+    let mut loc = server.localization().await;
+    let err = loc.localize(frame()).await.unwrap_err();
+    assert!(ran_full.elapsed() < hold, "the test itself took longer than the hold");
+    assert_eq!(err.code(), Code::ResourceExhausted, "{}", err.message());
+    assert_eq!(server.metric("floorloc_inference_rejected_total{reason=\"shedding\"}").await, 1.0);
+    // After the hold, the queue takes it again.
+    tokio::time::sleep(hold.saturating_sub(ran_full.elapsed()) + Duration::from_millis(50)).await;
+    let queued = tokio::spawn(async move { loc.localize(frame()).await });
+    until("a frame is queued", async || server.metric("floorloc_inference_queue_depth").await == 1.0).await;
+    drop(closed);
+    assert!(running.await.unwrap().is_ok());
+    assert!(queued.await.unwrap().is_ok());
     server.stop().await;
 }
 

@@ -8,8 +8,11 @@
 //! runs the stages and replies on a oneshot, so a frame makes one hop off
 //! the async runtime and decoding never runs beside the inference threads.
 //! Jobs whose caller went away (client cancel, deadline) are dropped before
-//! compute.
+//! compute. Once every place has been taken, for a hold time only frames a
+//! worker can start at once are admitted (`shed`): under sustained overload
+//! the queue would only add its wait to every accepted frame.
 
+mod shed;
 mod worker;
 
 use std::sync::Arc;
@@ -33,6 +36,9 @@ pub struct PoolConfig {
     pub max_batch: usize,
     /// Nice steps added to each inference thread (Linux; 0 = unchanged).
     pub worker_niceness: i32,
+    /// After a request finds every place taken, how long only frames that a
+    /// worker can start at once are admitted (zero: never).
+    pub shed_hold: Duration,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -146,6 +152,8 @@ pub struct Pool {
     tx: std::sync::Mutex<Option<crossbeam_channel::Sender<Job>>>,
     permits: Arc<Semaphore>,
     capacity: usize,
+    queue_capacity: usize,
+    shed: shed::Shedder,
     metrics: Arc<Metrics>,
     workers: std::sync::Mutex<Vec<JoinHandle<()>>>,
 }
@@ -178,6 +186,8 @@ impl Pool {
             tx: std::sync::Mutex::new(Some(tx)),
             permits: Arc::new(Semaphore::new(capacity)),
             capacity,
+            queue_capacity: capacity - workers,
+            shed: shed::Shedder::new(config.shed_hold, Instant::now()),
             metrics,
             workers: std::sync::Mutex::new(handles),
         }
@@ -189,6 +199,13 @@ impl Pool {
 
     /// Takes a place in the pipeline, or says at once that there is none.
     pub fn admit(&self) -> Result<Permit, InferError> {
+        let now = Instant::now();
+        let available = self.permits.available_permits();
+        // every worker busy (available places are only the queue's) while shedding
+        if available <= self.queue_capacity && !self.shed.may_queue(now) && !self.permits.is_closed() {
+            self.metrics.rejected.with_label_values(&["shedding"]).inc();
+            return Err(InferError::Overloaded { in_flight: self.capacity - available });
+        }
         match self.permits.clone().try_acquire_owned() {
             Ok(permit) => {
                 self.metrics.in_flight.inc();
@@ -196,6 +213,7 @@ impl Pool {
             }
             Err(tokio::sync::TryAcquireError::Closed) => Err(InferError::ShuttingDown),
             Err(tokio::sync::TryAcquireError::NoPermits) => {
+                self.shed.ran_full(now);
                 self.metrics.rejected.with_label_values(&["overloaded"]).inc();
                 Err(InferError::Overloaded { in_flight: self.capacity })
             }

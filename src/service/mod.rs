@@ -122,6 +122,7 @@ impl App {
                 queue_capacity: config.queue_capacity,
                 max_batch: config.max_batch,
                 worker_niceness: config.worker_niceness,
+                shed_hold: std::time::Duration::from_millis(config.shed_ms),
             },
             metrics.clone(),
         );

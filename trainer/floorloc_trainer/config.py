@@ -23,6 +23,12 @@ class EncoderConfig:
     # CNN only: channels of each stride-2 stage; the token stride is 2**len(widths)
     widths: tuple[int, ...] = ()
     blocks: tuple[int, ...] = ()  # residual blocks per CNN stage
+    # CNN floorplan only: a room-context stage after the token grid (model.RoomContext):
+    # "" none; "spread" features spread from cell to cell through learned
+    # passability (walls stop them), room_steps times; "attn" two
+    # self-attention blocks over the stride-8 grid
+    room_context: str = ""
+    room_steps: int = 24
 
     @property
     def grid(self) -> int:
@@ -153,8 +159,20 @@ def tiny_yaw_context() -> ModelConfig:
     return replace(tiny(), name="sloft-tiny-yawctx", data="sloft-tiny", yaw_context=(1, 2, 4, 8))
 
 
+def tiny_rooms(kind: str):
+    """`tiny` whose floorplan encoder adds a room-context stage (plan_rooms.py)."""
+    from dataclasses import replace
+
+    def make() -> ModelConfig:
+        t = tiny()
+        return replace(t, name=f"sloft-tiny-{kind}", data="sloft-tiny",
+                       floorplan=replace(t.floorplan, room_context=kind))
+    return make
+
+
 CONFIGS = {"paper": paper, "tiny": tiny, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
-           "tiny-walls": tiny_walls, "tiny-yawctx": tiny_yaw_context}
+           "tiny-walls": tiny_walls, "tiny-yawctx": tiny_yaw_context,
+           "tiny-spread": tiny_rooms("spread"), "tiny-attn": tiny_rooms("attn")}
 
 
 def get(name: str) -> ModelConfig:

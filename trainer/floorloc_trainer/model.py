@@ -231,6 +231,51 @@ class ResBlock(nn.Module):
         return F.relu(x + self.b(self.a(x)))
 
 
+class RoomSpread(nn.Module):
+    """Features spread from cell to cell through a learned passability.
+
+    The cells of one room share its type, but its label sits in one place:
+    a 1x1 conv picks what to spread, a 3x3 conv says how far a cell lets it
+    in (a wall should say 0), and `steps` times every cell takes the larger of
+    its value and its gated 3x3 neighbourhood's maximum, a flood fill that
+    walls stop. Max pooling is cheap in tract, and this runs once per
+    building (the floorplan stage).
+    """
+
+    def __init__(self, c: int, steps: int, channels: int = 32):
+        super().__init__()
+        self.steps = steps
+        self.pick = nn.Conv2d(c, channels, 1)
+        self.gate = nn.Conv2d(c, 1, 3, padding=1)
+        nn.init.constant_(self.gate.bias, 2.0)  # open at the start
+        self.out = nn.Conv2d(channels, c, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, f: torch.Tensor) -> torch.Tensor:
+        h = F.relu(self.pick(f))
+        g = torch.sigmoid(self.gate(f))
+        for _ in range(self.steps):
+            h = torch.maximum(h, g * F.max_pool2d(h, 3, 1, 1))
+        return f + self.out(h)
+
+
+class GridAttention(nn.Module):
+    """Self-attention blocks over a feature grid (with a learned position per cell)."""
+
+    def __init__(self, c: int, grid: int, blocks: int = 2, heads: int = 4):
+        super().__init__()
+        self.pos = nn.Parameter(torch.randn(1, grid * grid, c) * 0.02)
+        self.blocks = nn.ModuleList(SelfBlock(c, heads, 2.0, layer_scale=1e-2) for _ in range(blocks))
+
+    def forward(self, f: torch.Tensor) -> torch.Tensor:
+        n, c, h, w = f.shape
+        t = f.flatten(2).transpose(1, 2) + self.pos
+        for blk in self.blocks:
+            t = blk(t)
+        return t.transpose(1, 2).reshape(n, c, h, w)
+
+
 class CNNEncoder(nn.Module):
     """A small residual CNN whose output grid becomes the tokens.
 
@@ -257,6 +302,10 @@ class CNNEncoder(nn.Module):
             self.lat1 = nn.Conv2d(cin * 2, cin, 1)
             self.lat2 = nn.Conv2d(cin * 2, cin, 1)
             self.mix = conv_bn(cin, cin)
+        self.spread = RoomSpread(cin, cfg.room_steps) if context and cfg.room_context == "spread" else None
+        self.attn = GridAttention(cin * 2, cfg.grid // 2) if context and cfg.room_context == "attn" else None
+        if cfg.room_context not in ("", "spread", "attn") or (cfg.room_context and not context):
+            raise ValueError(f"room_context {cfg.room_context!r}: '', 'spread' or 'attn', floorplan only")
         self.proj = nn.Conv2d(cin, cfg.dim, 1)
         self.pos = nn.Parameter(torch.randn(1, cfg.tokens, cfg.dim) * 0.02)
         self.norm = nn.LayerNorm(cfg.dim)
@@ -265,10 +314,14 @@ class CNNEncoder(nn.Module):
         f = self.body(x)
         if self.context:
             d1 = self.down1(f)
+            if self.attn is not None:
+                d1 = self.attn(d1)
             d2 = self.down2(d1)
             f = f + F.interpolate(self.lat1(d1), scale_factor=2.0, mode="nearest") \
                 + F.interpolate(self.lat2(d2), scale_factor=4.0, mode="nearest")
             f = self.mix(f)
+            if self.spread is not None:
+                f = self.spread(f)
         t = self.proj(f).flatten(2).transpose(1, 2)
         return self.norm(t + self.pos)
 

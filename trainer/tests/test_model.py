@@ -175,3 +175,43 @@ def test_heatmap_softmax_factorises_into_cell_and_sub_cell():
     p_pix = torch.softmax(heat.flatten(1), dim=1).reshape(2, g, r, g, r).sum(dim=(2, 4))  # mass per cell
     p_cell = torch.softmax(extra["cell"].flatten(1), dim=1).reshape(2, g, g)
     assert torch.allclose(p_pix, p_cell, atol=1e-5)
+
+
+def test_room_spread_floods_a_room_and_stops_at_its_walls():
+    """RoomSpread with a hand-set passability: a value at one cell of a
+    room reaches every cell of it within `steps` and none across a wall."""
+    from floorloc_trainer.model import RoomSpread
+
+    s = RoomSpread(c=2, steps=12, channels=1)
+    with torch.no_grad():
+        s.pick.weight.zero_()
+        s.pick.bias.zero_()
+        s.pick.weight[0, 0] = 1.0  # spread input channel 0
+        s.gate.weight.zero_()
+        s.gate.weight[0, 1, 1, 1] = -50.0  # input channel 1 marks walls: closed
+        s.gate.bias.fill_(10.0)  # elsewhere open
+        s.out.weight.fill_(1.0)
+    f = torch.zeros(1, 2, 10, 10)
+    f[0, 1, :, 5] = 1.0  # a wall down column 5
+    f[0, 0, 2, 1] = 1.0  # the room's label, left of it
+    y = s(f)[0, 0]
+    assert (y[:, :5] > 0.99).all(), "every cell left of the wall has it"
+    assert (y[:, 5:] < 1e-6).all(), "no cell on or right of the wall"
+
+
+def test_room_context_starts_as_the_plain_encoder():
+    """The spread's output conv starts at zero, so `tiny-spread` begins as
+    the tiny encoder with the same weights; both variants give the tokens
+    the contract expects."""
+    from floorloc_trainer.model import make_encoder
+
+    torch.manual_seed(0)
+    plain = make_encoder(config.tiny().floorplan, context=True).eval()
+    x = torch.randn(1, 3, 192, 192)
+    for name in ("tiny-spread", "tiny-attn"):
+        cfg = config.get(name)
+        enc = make_encoder(cfg.floorplan, context=True).eval()
+        assert enc(x).shape == plain(x).shape == (1, cfg.floorplan.tokens, cfg.dim)
+    spread = make_encoder(config.get("tiny-spread").floorplan, context=True).eval()
+    spread.load_state_dict(plain.state_dict(), strict=False)
+    assert torch.allclose(spread(x), plain(x))
