@@ -8,11 +8,12 @@ cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
 cd trainer
 PY=../.venv/bin/python
-STEPS="${STEPS:-3200}"
+STEPS="${STEPS:-5200}"
+THREADS="${THREADS:-2}"
 RUN="${RUN:-runs/tiny}"
-$PY -m floorloc_trainer.train --config tiny --out "$RUN" --steps "$STEPS" --warmup 100 --val-every 200 --ckpt-every 100 --seed 0
+$PY -m floorloc_trainer.train --config tiny --out "$RUN" --steps "$STEPS" --warmup 100 --val-every 200 --ckpt-every 100 --seed 0 --threads "$THREADS"
 $PY -m floorloc_trainer.evaluate --config tiny --checkpoint "$RUN/last.pt" --out "$RUN/eval.json"
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny --checkpoint "$RUN/last.pt" --evaluation "$RUN/eval.json" \
-  --fixtures --version "${VERSION:-0.3.0}" --out ../models/sloft-tiny
+  --fixtures --version "${VERSION:-0.4.0}" --out ../models/sloft-tiny
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo
