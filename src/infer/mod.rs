@@ -186,7 +186,7 @@ impl Pool {
             tx: std::sync::Mutex::new(Some(tx)),
             permits: Arc::new(Semaphore::new(capacity)),
             capacity,
-            queue_capacity: capacity - workers,
+            queue_capacity: config.queue_capacity,
             shed: shed::Shedder::new(config.shed_hold, Instant::now()),
             metrics,
             workers: std::sync::Mutex::new(handles),

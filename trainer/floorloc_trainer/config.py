@@ -23,10 +23,11 @@ class EncoderConfig:
     # CNN only: channels of each stride-2 stage; the token stride is 2**len(widths)
     widths: tuple[int, ...] = ()
     blocks: tuple[int, ...] = ()  # residual blocks per CNN stage
-    # CNN floorplan only: a room-context stage after the token grid (model.RoomContext):
-    # "" none; "spread" features spread from cell to cell through learned
-    # passability (walls stop them), room_steps times; "attn" two
-    # self-attention blocks over the stride-8 grid
+    # CNN floorplan only, a room-context stage (plan_rooms.py): "" none;
+    # "spread" (model.RoomSpread) features spread room_steps times from cell
+    # to cell of the token grid through a learned passability (walls stop
+    # them); "attn" (model.GridAttention) two self-attention blocks over the
+    # stride-8 grid
     room_context: str = ""
     room_steps: int = 24
 

@@ -302,10 +302,10 @@ class CNNEncoder(nn.Module):
             self.lat1 = nn.Conv2d(cin * 2, cin, 1)
             self.lat2 = nn.Conv2d(cin * 2, cin, 1)
             self.mix = conv_bn(cin, cin)
-        self.spread = RoomSpread(cin, cfg.room_steps) if context and cfg.room_context == "spread" else None
-        self.attn = GridAttention(cin * 2, cfg.grid // 2) if context and cfg.room_context == "attn" else None
         if cfg.room_context not in ("", "spread", "attn") or (cfg.room_context and not context):
             raise ValueError(f"room_context {cfg.room_context!r}: '', 'spread' or 'attn', floorplan only")
+        self.spread = RoomSpread(cin, cfg.room_steps) if cfg.room_context == "spread" else None
+        self.attn = GridAttention(cin * 2, cfg.grid // 2) if cfg.room_context == "attn" else None
         self.proj = nn.Conv2d(cin, cfg.dim, 1)
         self.pos = nn.Parameter(torch.randn(1, cfg.tokens, cfg.dim) * 0.02)
         self.norm = nn.LayerNorm(cfg.dim)
