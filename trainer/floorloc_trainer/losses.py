@@ -77,9 +77,13 @@ def yaw_bin_cross_entropy(logits: torch.Tensor, yaw: torch.Tensor, kappa: float 
 
 
 def laplacian_smoothness(logits: torch.Tensor) -> torch.Tensor:
+    """Mean squared 5-point Laplacian of sigmoid(logits), edges replicated.
+    Written with shifted slices, not a 1-channel conv2d: on the CPU that
+    conv's backward took a third of a tiny training step."""
     p = torch.sigmoid(logits)
-    k = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]], device=logits.device)
-    return (F.conv2d(F.pad(p, (1, 1, 1, 1), mode="replicate"), k[None, None]) ** 2).mean()
+    q = F.pad(p, (1, 1, 1, 1), mode="replicate")
+    lap = q[..., :-2, 1:-1] + q[..., 2:, 1:-1] + q[..., 1:-1, :-2] + q[..., 1:-1, 2:] - 4 * p
+    return (lap ** 2).mean()
 
 
 def smooth_weight(step: int, total: int, w0: float) -> float:

@@ -53,6 +53,42 @@ def score(enc, head, pool, maps, patch: int) -> dict:
     return {"acc": float(accs.mean()), "by_px_per_m": parts}
 
 
+def pretrain(enc: nn.Module, head: nn.Module, pool, maps: np.ndarray, patch: int, steps: int,
+             batch: int = 8, lr: float = 2e-3, seed: int = 0, precision: str = "fp32",
+             val=None, every: int = 100, report=None) -> list[dict]:
+    """Train the floorplan encoder `enc` and the room classifier `head` on the
+    room maps of `pool` for `steps` steps (AdamW, 50 warm-up steps, cosine to 0,
+    a random quarter turn per batch). val = (pool, maps): scored every
+    `every` steps and at the end, each score passed to report(). precision
+    "bf16": the forward pass under bfloat16 autocast. Returns the scores."""
+    params = list(enc.parameters()) + list(head.parameters())
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.05)
+    rng = np.random.default_rng(seed)
+    t0, log = time.time(), []
+    for step in range(1, steps + 1):
+        idx = rng.choice(len(pool), batch, replace=False)
+        x = torch.from_numpy(np.stack([pool[i].plan for i in idx]))
+        k = int(rng.integers(0, 4))  # a quarter turn: plans come in every orientation
+        x = torch.rot90(x, k, (2, 3))
+        y = cells(np.rot90(maps[idx], k, (1, 2)), patch)
+        for g in opt.param_groups:
+            g["lr"] = lr * min(1.0, step / 50) * 0.5 * (1 + np.cos(np.pi * step / steps))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            logits = head(enc(x))
+        loss = F.cross_entropy(logits.float().flatten(0, 1), y.flatten())
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 2.0)
+        opt.step()
+        if val is not None and (step % every == 0 or step == steps):
+            s = score(enc, head, val[0], val[1], patch)
+            s.update(step=step, loss=float(loss.detach()), seconds=round(time.time() - t0, 1))
+            log.append(s)
+            if report:
+                report(s)
+    return log
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variant", default="tiny", help="a config name (tiny, tiny-rooms, ...)")
@@ -61,6 +97,7 @@ def main(argv=None):
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
     ap.add_argument("--cache", default=".cache")
     ap.add_argument("--out", default=None, help="write the scores as JSON here")
     args = ap.parse_args(argv)
@@ -75,30 +112,8 @@ def main(argv=None):
     val_maps = build_room_maps("val", 60, base, progress=False)
     enc = make_encoder(cfg.floorplan, context=True)
     head = nn.Linear(cfg.dim, OUTSIDE + 1)
-    params = list(enc.parameters()) + list(head.parameters())
-    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=0.05)
-    rng = np.random.default_rng(args.seed)
-    patch = cfg.floorplan.patch
-    t0, log = time.time(), []
-    for step in range(1, args.steps + 1):
-        idx = rng.choice(len(pool), args.batch, replace=False)
-        x = torch.from_numpy(np.stack([pool[i].plan for i in idx]))
-        k = int(rng.integers(0, 4))  # a quarter turn: plans come in every orientation
-        x = torch.rot90(x, k, (2, 3))
-        y = cells(np.rot90(maps[idx], k, (1, 2)), patch)
-        lr = args.lr * min(1.0, step / 50) * 0.5 * (1 + np.cos(np.pi * step / args.steps))
-        for g in opt.param_groups:
-            g["lr"] = lr
-        loss = F.cross_entropy(head(enc(x)).flatten(0, 1), y.flatten())
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 2.0)
-        opt.step()
-        if step % 100 == 0 or step == args.steps:
-            s = score(enc, head, val_pool, val_maps, patch)
-            s.update(step=step, loss=float(loss), seconds=round(time.time() - t0, 1))
-            log.append(s)
-            print(json.dumps(s), flush=True)
+    log = pretrain(enc, head, pool, maps, cfg.floorplan.patch, args.steps, args.batch, args.lr, args.seed,
+                   args.precision, val=(val_pool, val_maps), report=lambda s: print(json.dumps(s), flush=True))
     if args.out:
         Path(args.out).write_text(json.dumps({"variant": args.variant, "log": log}, indent=1))
 

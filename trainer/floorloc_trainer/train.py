@@ -34,7 +34,27 @@ def lr_at(step: int, total: int, warmup: int, base: float, floor: float = 0.02) 
     return base * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
 
 
-def forward(model: SLoFT, batch: dict, device) -> dict:
+def forward(model: SLoFT, batch: dict, device, precision: str = "fp32") -> dict:
+    """The model on a training batch. precision "bf16": the forward pass under
+    bfloat16 autocast (convolutions and matrix products in bf16, on the CPU's
+    AMX units where it has them; the weights, the optimiser and the losses stay
+    float32), the outputs returned as float32."""
+    if precision == "bf16":
+        with torch.autocast(device.type, dtype=torch.bfloat16):
+            outs = _forward(model, batch, device)
+        return _to_float32(outs)
+    return _forward(model, batch, device)
+
+
+def _to_float32(x):
+    if isinstance(x, dict):
+        return {k: _to_float32(v) for k, v in x.items()}
+    if torch.is_tensor(x) and x.is_floating_point():
+        return x.float()
+    return x
+
+
+def _forward(model: SLoFT, batch: dict, device) -> dict:
     plans = batch["plans"].to(device)
     frames = batch["frames"].to(device)
     b, m = frames.shape[:2]
@@ -134,6 +154,24 @@ def prepare_walls(model: SLoFT, args, train_pool, val_pool, cfg, cache, out: Pat
     return rays, {"seconds": time.time() - t0}
 
 
+def pretrain_plan(model: SLoFT, args, cfg, train_pool, val_pool, rooms, cache) -> dict:
+    """--plan-pretrain: the floorplan encoder and the semantic match's plan
+    room classifier trained alone on the training floors' room maps (8 plans
+    a step), scored on the validation floors' cells inside rooms."""
+    from .plan_rooms import pretrain
+
+    if cfg.plan_walls or rooms is None:
+        raise SystemExit("--plan-pretrain needs the room maps (--aux 1) and a plain floorplan encoder")
+    t0 = time.time()
+    val_rooms = load_or_build_rooms("val", args.val_floors, cfg, cache)
+    log = pretrain(model.floorplan_encoder, model.fusion.plan_room, train_pool, rooms, cfg.floorplan.patch,
+                   args.plan_pretrain, seed=args.seed, precision=args.precision, val=(val_pool, val_rooms),
+                   every=max(1, args.plan_pretrain // 4),
+                   report=lambda s: print(f"plan pretrain step {s['step']}: room type right on "
+                                          f"{100 * s['acc']:.1f} % of val cells inside rooms", flush=True))
+    return {"steps": args.plan_pretrain, "val_room_accuracy": log[-1]["acc"], "seconds": time.time() - t0}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="tiny", choices=sorted(configs.CONFIGS))
@@ -157,6 +195,11 @@ def main(argv=None):
     ap.add_argument("--ckpt-every", type=int, default=250)
     ap.add_argument("--threads", type=int, default=1,
                     help="torch CPU threads (0 = all cores; 1 leaves a core to the rest of the machine)")
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
+                    help="bf16: the forward pass under bfloat16 autocast (weights and losses stay float32)")
+    ap.add_argument("--plan-pretrain", type=int, default=0,
+                    help="steps of training the floorplan encoder and its room classifier alone on the room maps "
+                         "first (floorloc_trainer.plan_rooms), 0 = none")
     ap.add_argument("--cache", default=".cache", help="folder for generated data pools ('' = none)")
     ap.add_argument("--resume", help="checkpoint to resume from")
     ap.add_argument("--walls", help="tiny-walls: a trained wall net (floorloc_trainer.walls) instead of "
@@ -200,6 +243,10 @@ def main(argv=None):
     if cfg.plan_walls:
         rays, wall_meta = prepare_walls(model, args, train_pool, val_pool, cfg, cache, out)
         gen_s += wall_meta["seconds"]
+    pretrain_meta = None
+    if args.plan_pretrain and not args.resume:
+        pretrain_meta = pretrain_plan(model, args, cfg, train_pool, val_pool, rooms, cache)
+        gen_s += pretrain_meta["seconds"]
     batcher = Batcher(train_pool, cfg, seed=args.seed, rooms=rooms, geometry=geometry, plan_rays=rays)
     start, elapsed_before = 0, 0.0
     if args.resume:
@@ -209,6 +256,7 @@ def main(argv=None):
         batcher.rng.bit_generator.state = state["batcher_rng"]
         torch.set_rng_state(state["torch_rng"])
         start, elapsed_before = state["step"], state.get("train_seconds", 0.0)
+        pretrain_meta = state.get("meta", {}).get("plan_pretrain")
         print(f"resumed at step {start}")
 
     log = open(out / "log.jsonl", "a")
@@ -232,7 +280,7 @@ def main(argv=None):
                   "plan_inside", "plan_wall"):
             if k in batch:
                 batch[k] = batch[k].to(device)
-        outs = forward(model, batch, device)
+        outs = forward(model, batch, device, args.precision)
         loss, terms = total_loss(outs, batch, cfg.kappa_scale, cfg.kappa_offset, step, args.steps, args.sigma,
                                  cell_sigma=args.cell_sigma)
         opt.zero_grad(set_to_none=True)
@@ -263,6 +311,7 @@ def main(argv=None):
                               "data_minutes": round(gen_s / 60, 1),
                               "data": f"synthetic world v{world.WORLD_VERSION}, train split: "
                                       f"{args.floors} floors x {args.walks} walks x 7 frames",
+                              "plan_pretrain": pretrain_meta,
                               "args": vars(args)}}
             tmp = out / "last.pt.tmp"
             torch.save(state, tmp)

@@ -55,3 +55,13 @@ def test_laplacian_is_zero_on_flat_maps_and_anneals_to_zero_by_half_time():
     assert float(laplacian_smoothness(bumpy)) > 0.01
     assert smooth_weight(0, 100, 1.0) == 1.0
     assert smooth_weight(50, 100, 1.0) == 0.0 and smooth_weight(90, 100, 1.0) == 0.0
+
+
+def test_laplacian_is_the_five_point_stencil_with_replicated_edges():
+    import torch.nn.functional as F
+
+    x = torch.randn(2, 1, 13, 9, dtype=torch.float64)
+    p = torch.sigmoid(x)
+    k = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]], dtype=torch.float64)
+    ref = (F.conv2d(F.pad(p, (1, 1, 1, 1), mode="replicate"), k[None, None]) ** 2).mean()
+    assert abs(float(laplacian_smoothness(x) - ref)) < 1e-12

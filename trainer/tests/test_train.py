@@ -1,0 +1,47 @@
+"""Training-loop pieces: the bf16 forward pass and the plan encoder's room pre-training."""
+import numpy as np
+import torch
+import torch.nn as nn
+
+from floorloc_trainer import config, data, world
+from floorloc_trainer.model import SLoFT, make_encoder
+from floorloc_trainer.plan_rooms import pretrain, score
+from floorloc_trainer.train import forward
+
+
+def _pool(n: int, cfg):
+    seeds = world.split_seeds("val", n)
+    pool = [data.make_floor_sample(s, "val", cfg, walks=1, frames=7) for s in seeds]
+    rooms = np.stack([data.room_map(s, "val", cfg) for s in seeds])
+    return pool, rooms
+
+
+def test_bf16_forward_returns_float32_close_to_the_float32_pass():
+    cfg = config.tiny()
+    torch.manual_seed(0)
+    model = SLoFT(cfg).eval()
+    pool, rooms = _pool(1, cfg)
+    batch = data.Batcher(pool, cfg, seed=0, augment=False, rooms=rooms).batch(1, 2)
+    with torch.no_grad():
+        ref = forward(model, batch, torch.device("cpu"))
+        low = forward(model, batch, torch.device("cpu"), "bf16")
+    for key in ("heatmap", "orientation", "kappa"):
+        assert low[key].dtype == torch.float32 and low[key].shape == ref[key].shape
+    assert all(v.dtype != torch.bfloat16 for v in low["extra"].values() if torch.is_tensor(v))
+    # the cell logits agree to bf16's precision (8 bits of mantissa through a few layers)
+    a, b = ref["extra"]["cell"], low["extra"]["cell"]
+    assert float((a - b).abs().max()) < 0.05 * float(a.abs().max()) + 0.05
+    assert float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1]) > 0.97
+
+
+def test_room_pretraining_teaches_the_plan_encoder_its_rooms():
+    cfg = config.tiny()
+    torch.manual_seed(0)
+    pool, rooms = _pool(3, cfg)
+    enc = make_encoder(cfg.floorplan, context=True)
+    head = nn.Linear(cfg.dim, cfg.room_classes)
+    before = score(enc, head, pool, rooms, cfg.floorplan.patch)["acc"]
+    log = pretrain(enc, head, pool, rooms, cfg.floorplan.patch, steps=40, batch=3, lr=3e-3,
+                   val=(pool, rooms), every=20, precision="bf16")
+    assert [s["step"] for s in log] == [20, 40]
+    assert log[-1]["acc"] > before + 0.15 and log[-1]["loss"] < 1.5
