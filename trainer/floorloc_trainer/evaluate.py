@@ -6,7 +6,8 @@ Metrics of the paper (R@0.1m, R@0.5m, R@1m, R@1m30deg, median position and
 yaw error) for single frames and for 7-frame sequences (the same target
 frames), on all test floors and on the ambiguous ones (a room type repeated),
 beside two baselines (uniform random guess, floorplan centre), and error by
-confidence decile (kappa and heatmap peak probability).
+confidence decile (kappa, the heatmap's peak probability and its mass
+within 2 m of the peak; Spearman also for the 68 % radius).
 """
 from __future__ import annotations
 
@@ -61,6 +62,19 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
+def spread(prob: np.ndarray, pi: int, pj: int, px_per_m: float, radius_m: float = 2.0) -> dict:
+    """The service's other position confidences, on one heatmap (pixels of
+    the preprocessed plan) with its peak at row pi, column pj: the mass
+    within radius_m of the peak (the first candidate's mass at the server's
+    default suppression radius) and the radius holding 68 % of the mass."""
+    ii, jj = np.indices(prob.shape)
+    d = np.hypot(ii - pi, jj - pj).ravel() / px_per_m
+    p = prob.ravel()
+    order = np.argsort(d, kind="stable")
+    k = min(int(np.searchsorted(np.cumsum(p[order]), 0.68)), len(order) - 1)
+    return {"peak_mass": float(p[d <= radius_m].sum()), "radius_68_m": float(d[order[k]])}
+
+
 @torch.no_grad()
 def run(model, pool, cfg, rng: np.random.Generator) -> dict:
     rows = []
@@ -92,6 +106,7 @@ def run(model, pool, cfg, rng: np.random.Generator) -> dict:
                     "yaw_err": float(yaw_diff_deg(yaw, fs.yaw[i, -1])),
                     "kappa": cfg.kappa_offset + cfg.kappa_scale * float(kappa[i, 0]),
                     "peak_p": float(prob[i, peak[i]]),
+                    **spread(prob[i].reshape(size, size).numpy(), pi, pj, fs.ppm * fs.scale),
                 })
                 if mode == "single":
                     ux, uy = rng.uniform(0, w_px), rng.uniform(0, h_px)
@@ -116,10 +131,15 @@ def summarize(rows: list[dict]) -> dict:
         res[mode + "_ambiguous"] = metrics(ea, ya)
         kappa = np.array([x["kappa"] for x in r])
         peak = np.array([x["peak_p"] for x in r])
+        mass = np.array([x["peak_mass"] for x in r])
+        r68 = np.array([x["radius_68_m"] for x in r])
         res[mode + "_confidence"] = {
             "spearman_kappa_vs_yaw_err": spearman(kappa, y),
             "spearman_peak_p_vs_xy_err": spearman(peak, e),
+            "spearman_peak_mass_vs_xy_err": spearman(mass, e),
+            "spearman_radius_68_vs_xy_err": spearman(r68, e),
             "by_peak_probability_decile": deciles(peak, e),
+            "by_peak_mass_decile": deciles(mass, e),
             "by_kappa_decile": [d | {"median_yaw_deg": float(np.median(y[p]))}
                                 for d, p in zip(deciles(kappa, e), np.array_split(np.argsort(kappa), 10))],
         }
@@ -152,8 +172,15 @@ def main(argv=None):
         print(k, json.dumps(res[k]))
     for k, v in res["baselines"].items():
         print("baseline", k, json.dumps(v))
-    print("confidence (single): spearman(peak_p, xy err) = %.3f, spearman(kappa, yaw err) = %.3f" % (
-        res["single_confidence"]["spearman_peak_p_vs_xy_err"], res["single_confidence"]["spearman_kappa_vs_yaw_err"]))
+    for mode in ("single", "sequence"):
+        c = res[mode + "_confidence"]
+        print(f"confidence ({mode}): spearman with xy err: peak_p {c['spearman_peak_p_vs_xy_err']:.3f}, "
+              f"peak mass within 2 m {c['spearman_peak_mass_vs_xy_err']:.3f}, "
+              f"radius_68 {c['spearman_radius_68_vs_xy_err']:.3f}; kappa with yaw err "
+              f"{c['spearman_kappa_vs_yaw_err']:.3f}")
+        for name in ("by_peak_probability_decile", "by_peak_mass_decile"):
+            print(f"  {name}: median m " + " ".join(f"{d['median_xy_m']:.2f}" for d in c[name])
+                  + " | R@1m " + " ".join(f"{d['r_1m']:.2f}" for d in c[name]))
 
 
 if __name__ == "__main__":
