@@ -245,8 +245,7 @@ def main(argv=None):
         gen_s += wall_meta["seconds"]
     pretrain_meta = None
     if args.plan_pretrain and not args.resume:
-        pretrain_meta = pretrain_plan(model, args, cfg, train_pool, val_pool, rooms, cache)
-        gen_s += pretrain_meta["seconds"]
+        pretrain_meta = pretrain_plan(model, args, cfg, train_pool, val_pool, rooms, cache)  # its own minutes
     batcher = Batcher(train_pool, cfg, seed=args.seed, rooms=rooms, geometry=geometry, plan_rays=rays)
     start, elapsed_before = 0, 0.0
     if args.resume:
