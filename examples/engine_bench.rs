@@ -8,7 +8,8 @@
 //! Protocol: it prints one JSON line `{"ready": ...}`, then answers each
 //! `run STAGE REPS` with `{"stage": STAGE, "ms": [...]}`; `quit` or end of
 //! input stops it. STAGE is floorplan_encoder, image_encoder,
-//! sequence_aggregator (max_frames frames), fusion, or postprocess (the
+//! sequence_aggregator (max_frames frames; `sequence_aggregator@N` for N
+//! frames), fusion, or postprocess (the
 //! server's post-processing of the fusion stage's answer on these inputs).
 //!
 //!     cargo run --release --example engine_bench -- models/sloft-tiny [THREADS]
@@ -81,6 +82,13 @@ fn run_stage(engine: &TractEngine, inputs: &Inputs, stage: &str) -> Result<(), S
         "floorplan_encoder" => engine.encode_floorplan(&inputs.plan).map(drop),
         "image_encoder" => engine.encode_images(&[&inputs.frame]).map(drop),
         "sequence_aggregator" => engine.aggregate(&inputs.frame_tokens.iter().collect::<Vec<_>>()).map(drop),
+        s if s.starts_with("sequence_aggregator@") => {
+            let n: usize = s["sequence_aggregator@".len()..].parse().map_err(|_| format!("bad frame count in {s:?}"))?;
+            if n == 0 || n > inputs.frame_tokens.len() {
+                return Err(format!("{s:?}: 1..={} frames", inputs.frame_tokens.len()));
+            }
+            engine.aggregate(&inputs.frame_tokens[..n].iter().collect::<Vec<_>>()).map(drop)
+        }
         "fusion" => engine.fuse(&[(&inputs.frame_tokens[0], &inputs.plan_tokens)]).map(drop),
         "postprocess" => {
             // The server's default parameters on the demo floorplan's

@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
 # Reproduces models/sloft-tiny/ from nothing: generate the synthetic world,
 # train (seed 0), evaluate on the test floors, export with fixtures.
-# About 75 minutes on 2 CPU cores (the plan's room pre-training and the
-# training ~65 of them); deterministic up to floating-point noise.
+# About 75 minutes on 2 cores of a CPU with AMX (the development host), where
+# PRECISION=auto trains in bf16 (the plan's room pre-training and the
+# training ~67 of the minutes); deterministic up to floating-point noise.
+# On a CPU without bf16 hardware auto means float32, and a step costs more:
+# 0.86 s against 0.27 s on a 2-core Skylake-SP host (about 2.5 hours).
+# FLOORS / WALKS size the training pool (the shipped bundle: 800 x 4).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
@@ -10,11 +14,13 @@ cd trainer
 PY=../.venv/bin/python
 STEPS="${STEPS:-10000}"
 PLAN_PRETRAIN="${PLAN_PRETRAIN:-6000}"
-PRECISION="${PRECISION:-bf16}"
+PRECISION="${PRECISION:-auto}"
 THREADS="${THREADS:-2}"
+FLOORS="${FLOORS:-800}"
+WALKS="${WALKS:-4}"
 RUN="${RUN:-runs/tiny}"
 $PY -m floorloc_trainer.train --config tiny --out "$RUN" --steps "$STEPS" --warmup 100 --val-every 200 --ckpt-every 100 --seed 0 --threads "$THREADS" \
-  --plan-pretrain "$PLAN_PRETRAIN" --precision "$PRECISION"
+  --floors "$FLOORS" --walks "$WALKS" --plan-pretrain "$PLAN_PRETRAIN" --precision "$PRECISION"
 $PY -m floorloc_trainer.evaluate --config tiny --checkpoint "$RUN/last.pt" --out "$RUN/eval.json"
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny --checkpoint "$RUN/last.pt" --evaluation "$RUN/eval.json" \

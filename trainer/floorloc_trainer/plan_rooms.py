@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from . import config as configs
 from .data import OUTSIDE, build_room_maps
 from .model import make_encoder
-from .train import load_or_build_pool, load_or_build_rooms
+from .train import load_or_build_pool, load_or_build_rooms, resolve_precision
 
 
 def cells(maps: np.ndarray, patch: int) -> torch.Tensor:
@@ -97,12 +97,14 @@ def main(argv=None):
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto"],
+                    help="auto: bf16 only where the CPU multiplies bf16 natively (train.resolve_precision)")
     ap.add_argument("--cache", default=".cache")
     ap.add_argument("--out", default=None, help="write the scores as JSON here")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
+    args.precision = resolve_precision(args.precision, torch.device("cpu"))
     cfg = configs.get(args.variant)
     base = configs.get("tiny")  # the pools are the shipped config's
     cache = Path(args.cache)

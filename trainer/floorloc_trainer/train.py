@@ -34,6 +34,49 @@ def lr_at(step: int, total: int, warmup: int, base: float, floor: float = 0.02) 
     return base * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
 
 
+def cpu_has_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 in hardware (AMX or AVX512-BF16).
+    Without it oneDNN emulates bf16 and a step gets slower, not faster: on a
+    Skylake-SP host (AVX-512, neither unit) a tiny step took 1.9 s in bf16
+    against 0.86 s in float32; on a host with AMX 0.27 s
+    against 0.40 s."""
+    try:
+        import torch.cpu as tc
+
+        return bool(tc._is_amx_tile_supported() or tc._is_avx512_bf16_supported())
+    except (AttributeError, RuntimeError):
+        pass
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """--precision auto: bf16 where the hardware runs it natively (a CUDA
+    device with bf16, a CPU with AMX or AVX512-BF16), float32 elsewhere."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if cpu_has_bf16() else "fp32"
+
+
+def host_description() -> str:
+    """The CPU model and thread count, for the checkpoint's meta: step times
+    (and so the minutes a run took) depend on them."""
+    name = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name}, {os.cpu_count()} logical CPUs, torch threads {torch.get_num_threads()}"
+
+
 def forward(model: SLoFT, batch: dict, device, precision: str = "fp32") -> dict:
     """The model on a training batch. precision "bf16": the forward pass under
     bfloat16 autocast (convolutions and matrix products in bf16, on the CPU's
@@ -195,8 +238,9 @@ def main(argv=None):
     ap.add_argument("--ckpt-every", type=int, default=250)
     ap.add_argument("--threads", type=int, default=1,
                     help="torch CPU threads (0 = all cores; 1 leaves a core to the rest of the machine)")
-    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
-                    help="bf16: the forward pass under bfloat16 autocast (weights and losses stay float32)")
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto"],
+                    help="bf16: the forward pass under bfloat16 autocast (weights and losses stay float32); "
+                         "auto: bf16 only where the hardware multiplies bf16 natively (AMX, AVX512-BF16, CUDA)")
     ap.add_argument("--plan-pretrain", type=int, default=0,
                     help="steps of training the floorplan encoder and its room classifier alone on the room maps "
                          "first (floorloc_trainer.plan_rooms), 0 = none")
@@ -215,6 +259,8 @@ def main(argv=None):
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    args.precision = resolve_precision(args.precision, device)
+    print(f"precision {args.precision} on {host_description()}", flush=True)
     cfg = configs.get(args.config)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -311,6 +357,7 @@ def main(argv=None):
                               "data": f"synthetic world v{world.WORLD_VERSION}, train split: "
                                       f"{args.floors} floors x {args.walks} walks x 7 frames",
                               "plan_pretrain": pretrain_meta,
+                              "precision": args.precision, "host": host_description(),
                               "args": vars(args)}}
             tmp = out / "last.pt.tmp"
             torch.save(state, tmp)

@@ -6,7 +6,7 @@ import torch.nn as nn
 from floorloc_trainer import config, data, world
 from floorloc_trainer.model import SLoFT, make_encoder
 from floorloc_trainer.plan_rooms import pretrain, score
-from floorloc_trainer.train import forward
+from floorloc_trainer.train import cpu_has_bf16, forward, resolve_precision
 
 
 def _pool(n: int, cfg):
@@ -32,6 +32,13 @@ def test_bf16_forward_returns_float32_close_to_the_float32_pass():
     a, b = ref["extra"]["cell"], low["extra"]["cell"]
     assert float((a - b).abs().max()) < 0.05 * float(a.abs().max()) + 0.05
     assert float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1]) > 0.97
+
+
+def test_precision_auto_follows_the_hardware_and_explicit_choices_stand():
+    cpu = torch.device("cpu")
+    assert resolve_precision("fp32", cpu) == "fp32"
+    assert resolve_precision("bf16", cpu) == "bf16"
+    assert resolve_precision("auto", cpu) == ("bf16" if cpu_has_bf16() else "fp32")
 
 
 def test_room_pretraining_teaches_the_plan_encoder_its_rooms():
