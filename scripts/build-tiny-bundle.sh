@@ -24,5 +24,5 @@ $PY -m floorloc_trainer.train --config tiny --out "$RUN" --steps "$STEPS" --warm
 $PY -m floorloc_trainer.evaluate --config tiny --checkpoint "$RUN/last.pt" --out "$RUN/eval.json"
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny --checkpoint "$RUN/last.pt" --evaluation "$RUN/eval.json" \
-  --fixtures --version "${VERSION:-0.5.0}" --out ../models/sloft-tiny
+  --fixtures --keep-weights --version "${VERSION:-0.5.0}" --out ../models/sloft-tiny
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo

@@ -191,12 +191,15 @@ def main(argv=None):
     ap.add_argument("--evaluation", help="JSON file written by floorloc_trainer.evaluate")
     ap.add_argument("--version", default="0.1.0")
     ap.add_argument("--skip-check", action="store_true", help="skip the onnxruntime comparison")
+    ap.add_argument("--keep-weights", action="store_true",
+                    help="also write weights.pt (the state dict the stages come from) into the bundle, so a "
+                         "later change of the exported form needs no retraining: export --checkpoint BUNDLE/weights.pt")
     args = ap.parse_args(argv)
 
     model, meta = load_model(args.config, args.checkpoint, args.seed)
     evaluation = json.loads(Path(args.evaluation).read_text()) if args.evaluation else None
     export_bundle(model, Path(args.out), meta, evaluation=evaluation, fixtures=args.fixtures,
-                  version=args.version, check=not args.skip_check, seed=args.seed)
+                  version=args.version, check=not args.skip_check, seed=args.seed, keep_weights=args.keep_weights)
 
 
 def export_form(model: SLoFT) -> SLoFT:
@@ -210,8 +213,11 @@ def export_form(model: SLoFT) -> SLoFT:
 
 
 def export_bundle(model: SLoFT, out: Path, meta: dict, evaluation: dict | None = None, fixtures: bool = False,
-                  version: str = "0.1.0", check: bool = True, seed: int = 0) -> dict:
-    """Writes the stage files, optional fixtures and manifest.json; returns the manifest."""
+                  version: str = "0.1.0", check: bool = True, seed: int = 0, keep_weights: bool = False) -> dict:
+    """Writes the stage files, optional fixtures and manifest.json; returns the manifest.
+    keep_weights: weights.pt beside them, the model's state dict and meta in
+    the form `load_model` reads (a training checkpoint without the optimiser),
+    listed in the manifest with its sha256; the server never reads it."""
     out.mkdir(parents=True, exist_ok=True)
     stages = {}
     reference = stage_specs(model)  # onnxruntime is checked against the model as trained
@@ -229,6 +235,11 @@ def export_bundle(model: SLoFT, out: Path, meta: dict, evaluation: dict | None =
         write_fixtures(model, out / "fixtures", seed=seed)
         meta = meta | {"fixtures": True}
     manifest = manifest_for(model, stages, meta, evaluation, version)
+    if keep_weights:
+        path = out / "weights.pt"
+        torch.save({"model": model.state_dict(), "meta": meta}, path)
+        manifest["weights"] = {"file": path.name, "sha256": sha256(path),
+                               "use": "python -m floorloc_trainer.export --checkpoint <this file> ..."}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     print(f"wrote {out / 'manifest.json'}")
     return manifest

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from floorloc_trainer import config
-from floorloc_trainer.export import export_bundle, sha256
+from floorloc_trainer.export import export_bundle, load_model, sha256
 from floorloc_trainer.model import SLoFT
 
 
@@ -22,8 +22,13 @@ def test_tiny_bundle_round_trip(tmp_path, name):
     for p in model.aggregator.parameters():  # make the aggregator do something
         torch.nn.init.normal_(p, std=0.02)
     model.eval()
-    manifest = export_bundle(model, tmp_path, {"weights": "random"}, check=True)
+    manifest = export_bundle(model, tmp_path, {"weights": "random"}, check=True, keep_weights=name == "tiny")
     cfg = model.cfg
+    if name == "tiny":  # the kept weights re-export the same model
+        assert sha256(tmp_path / "weights.pt") == manifest["weights"]["sha256"]
+        again, _ = load_model(name, str(tmp_path / "weights.pt"), seed=1)
+        for (k, a), b in zip(model.state_dict().items(), again.state_dict().values()):
+            assert torch.equal(a, b), k
     assert set(manifest["stages"]) == {"floorplan_encoder", "image_encoder", "sequence_aggregator", "fusion"}
     for st in manifest["stages"].values():
         # float32 graphs reordered by the exporter: agreement to ~1e-4 of logits of order 10
