@@ -9,7 +9,8 @@
 //! `run STAGE REPS` with `{"stage": STAGE, "ms": [...]}`; `quit` or end of
 //! input stops it. STAGE is floorplan_encoder, image_encoder,
 //! sequence_aggregator (max_frames frames; `sequence_aggregator@N` for N
-//! frames), fusion, or postprocess (the
+//! frames), fusion (the floorplan's tokens folded into its own plan, as the
+//! server runs it), fusion_shared (one plan for every floorplan), or postprocess (the
 //! server's post-processing of the fusion stage's answer on these inputs).
 //!
 //!     cargo run --release --example engine_bench -- models/sloft-tiny [THREADS]
@@ -77,13 +78,15 @@ impl Inputs {
     }
 }
 
-fn run_stage(engine: &TractEngine, inputs: &Inputs, stage: &str) -> Result<(), String> {
+fn run_stage(engine: &TractEngine, shared: &TractEngine, inputs: &Inputs, stage: &str) -> Result<(), String> {
     let r = match stage {
+        "fusion_shared" => shared.fuse(&[(&inputs.frame_tokens[0], &inputs.plan_tokens)]).map(drop),
         "floorplan_encoder" => engine.encode_floorplan(&inputs.plan).map(drop),
         "image_encoder" => engine.encode_images(&[&inputs.frame]).map(drop),
         "sequence_aggregator" => engine.aggregate(&inputs.frame_tokens.iter().collect::<Vec<_>>()).map(drop),
         s if s.starts_with("sequence_aggregator@") => {
-            let n: usize = s["sequence_aggregator@".len()..].parse().map_err(|_| format!("bad frame count in {s:?}"))?;
+            let n: usize =
+                s["sequence_aggregator@".len()..].parse().map_err(|_| format!("bad frame count in {s:?}"))?;
             if n == 0 || n > inputs.frame_tokens.len() {
                 return Err(format!("{s:?}: 1..={} frames", inputs.frame_tokens.len()));
             }
@@ -109,6 +112,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t0 = Instant::now();
     let threads: usize = std::env::args().nth(2).map_or(Ok(1), |t| t.parse())?;
     let engine = TractEngine::load(&bundle)?.with_intra_op_threads(threads);
+    // the same bundle without per-floorplan fusion plans, for `fusion_shared`
+    let shared = TractEngine::load(&bundle)?.with_intra_op_threads(threads).with_folded_floorplans(false);
     let load_s = t0.elapsed().as_secs_f64();
     let spec = engine.spec().clone();
     let inputs = Inputs::new(&engine)?;
@@ -133,7 +138,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let mut error = None;
                 for _ in 0..reps {
                     let t = Instant::now();
-                    if let Err(e) = run_stage(&engine, &inputs, stage) {
+                    if let Err(e) = run_stage(&engine, &shared, &inputs, stage) {
                         error = Some(e);
                         break;
                     }

@@ -54,6 +54,16 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_INTRA_OP_THREADS", default_value_t = 1)]
     pub intra_op_threads: usize,
 
+    /// Give each registered floorplan its own fusion plan with its tokens
+    /// folded in: tract then packs them once instead of on every frame and
+    /// computes the plan-only part once. Measured on the tiny bundle
+    /// (docs/performance.md, tenth round): fusion 7.8 ms against 11.4 ms a
+    /// frame, for ~150 ms more per PutFloorplan and ~2 MiB more per cached
+    /// floorplan (estimated as the fusion file plus the tokens, counted against
+    /// --cache-mib). `false`: one plan for all.
+    #[arg(long, env = "FLOORLOC_FOLD_FLOORPLANS", default_value_t = true, action = clap::ArgAction::Set)]
+    pub fold_floorplans: bool,
+
     /// Frames that may wait for a worker beyond those running. Past it,
     /// requests are refused at once with RESOURCE_EXHAUSTED: a longer queue
     /// only trades refusals for latency. Measured at 10x overload on 2

@@ -171,14 +171,15 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     let metrics_listener = bind(config.metrics_listen).await?;
     let model = config.model.clone();
     let started = std::time::Instant::now();
-    let (threads, niceness) = (config.intra_op_threads, config.worker_niceness);
+    let (threads, niceness, fold) = (config.intra_op_threads, config.worker_niceness, config.fold_floorplans);
     // Loaded on a thread of its own, lowered like the inference threads: the
     // intra-op pool's threads start here and inherit its priority (the
     // blocking pool's threads go on serving floorplan decoding and storage at full priority).
     let (loaded_tx, loaded) = tokio::sync::oneshot::channel();
     std::thread::Builder::new().name("floorloc-load".into()).spawn(move || {
         crate::infer::lower_priority(niceness);
-        let _ = loaded_tx.send(TractEngine::load(&model).map(|e| e.with_intra_op_threads(threads)));
+        let _ = loaded_tx
+            .send(TractEngine::load(&model).map(|e| e.with_intra_op_threads(threads).with_folded_floorplans(fold)));
     })?;
     let engine =
         loaded.await.map_err(|_| ServeError::Io(std::io::Error::other("the model-loading thread panicked")))??;

@@ -255,7 +255,11 @@ async fn health_reflection_metrics_and_paging() {
     assert_eq!(got.image, d.plan);
 
     let spec = engine().spec().clone();
-    let cache_bytes = format!("floorloc_token_cache_bytes {}", 3 * spec.floorplan_tokens * spec.floorplan_dim * 4);
+    // each cached floorplan: its tokens, and its folded fusion plan (engine::tract:
+    // counted as the fusion file's weights plus the tokens' packed copy)
+    let floats = spec.floorplan_tokens * spec.floorplan_dim * 4;
+    let fusion_file = std::fs::metadata(bundle().join("fusion.onnx")).unwrap().len() as usize;
+    let cache_bytes = format!("floorloc_token_cache_bytes {}", 3 * (2 * floats + fusion_file));
     let text = scrape(server.metrics_addr).await;
     for name in [
         "grpc_server_handled_total{grpc_code=\"OK\",grpc_method=\"PutFloorplan\"",

@@ -220,3 +220,31 @@ fn the_aggregator_takes_every_frame_count_up_to_its_maximum() {
     let err = engine.fuse(&[(&reshaped, &plan)]).unwrap_err().to_string();
     assert!(err.contains(&format!("expected {k} x {c}")), "{err}");
 }
+
+/// Each floorplan gets a fusion plan with its tokens folded in (engine::tract,
+/// `BakedFusion`): it answers as the shared plan does, for every fixture
+/// frame, and the floorplan's cached bytes count the folded plan.
+#[test]
+fn a_floorplan_folded_into_its_own_fusion_plan_answers_as_the_shared_plan() {
+    let fx = Fixtures::load();
+    let folded = engine();
+    let shared = TractEngine::load(&bundle()).unwrap().with_folded_floorplans(false);
+    let spec = folded.spec().clone();
+    let plan_data = fx.tensor("floorplan_tokens").1;
+    let for_folded = Tokens::new(spec.floorplan_tokens, spec.floorplan_dim, plan_data.clone());
+    let for_shared = Tokens::new(spec.floorplan_tokens, spec.floorplan_dim, plan_data);
+    let floats = for_shared.bytes();
+    assert_eq!(floats, spec.floorplan_tokens * spec.floorplan_dim * 4);
+    let (shape, images) = fx.tensor("image_tokens");
+    for i in 0..shape[0] {
+        let image = Tokens::new(spec.image_tokens, spec.dim, chunk(&images, i, shape[0]));
+        let a = folded.fuse(&[(&image, &for_folded)]).unwrap().remove(0);
+        let b = shared.fuse(&[(&image, &for_shared)]).unwrap().remove(0);
+        let d = max_abs_diff(&a.heatmap, &b.heatmap);
+        eprintln!("frame {i}: folded vs shared fusion plan, heatmap max abs diff {d:.2e}");
+        assert!(d < 1e-4, "frame {i}: heatmap {d}");
+        assert!(max_abs_diff(&a.orientation, &b.orientation) < 1e-5 && (a.kappa_raw - b.kappa_raw).abs() < 1e-5);
+    }
+    assert!(for_folded.bytes() > floats, "the folded plan is not counted: {}", for_folded.bytes());
+    assert_eq!(for_shared.bytes(), floats, "folding off: only the floats");
+}

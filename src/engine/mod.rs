@@ -10,8 +10,9 @@ pub mod resample;
 pub mod tract;
 pub mod vonmises;
 
+use std::any::Any;
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use tract_onnx::prelude::{IntoTValue, IntoTensor, TValue, Tensor};
 
@@ -46,6 +47,17 @@ pub struct Tokens {
     pub rows: usize,
     pub dim: usize,
     value: TValue,
+    /// What an engine prepared for these tokens once, shared by every clone
+    /// (the tract engine: a fusion plan with a floorplan's tokens folded in,
+    /// `tract::BakedFusion`). Empty until the engine fills it.
+    prepared: Arc<OnceLock<Prepared>>,
+}
+
+/// An engine's preparation for one set of tokens and the bytes it holds.
+#[derive(Clone)]
+pub(crate) struct Prepared {
+    pub(crate) value: Option<Arc<dyn Any + Send + Sync>>,
+    pub(crate) bytes: usize,
 }
 
 impl Tokens {
@@ -54,7 +66,7 @@ impl Tokens {
     pub fn new(rows: usize, dim: usize, data: Vec<f32>) -> Self {
         assert_eq!(rows * dim, data.len(), "tokens: {rows} x {dim} is not {} floats", data.len());
         let tensor = Tensor::from_shape(&[1, rows, dim], &data).expect("the shape was checked");
-        Tokens { rows, dim, value: tensor.into_tvalue() }
+        Tokens { rows, dim, value: tensor.into_tvalue(), prepared: Arc::default() }
     }
 
     /// Tokens holding a stage's output as it is: plain f32, `rows x dim`
@@ -72,7 +84,7 @@ impl Tokens {
         } else {
             value.into_tensor().into_shape(&[1, rows, dim]).map_err(|e| format!("{e:#}"))?.into_tvalue()
         };
-        Ok(Tokens { rows, dim, value })
+        Ok(Tokens { rows, dim, value, prepared: Arc::default() })
     }
 
     pub fn data(&self) -> &[f32] {
@@ -85,8 +97,17 @@ impl Tokens {
         self.value.clone()
     }
 
+    /// The floats, plus what an engine prepared for them (a floorplan's
+    /// folded fusion plan), so a cache bounded in bytes counts both.
     pub fn bytes(&self) -> usize {
-        self.rows * self.dim * std::mem::size_of::<f32>()
+        self.rows * self.dim * std::mem::size_of::<f32>() + self.prepared.get().map_or(0, |p| p.bytes)
+    }
+
+    /// The engine's preparation for these tokens, made by `make` on the
+    /// first call (from any clone) and shared from then on; `None` inside
+    /// when it could not be made, and then not tried again.
+    pub(crate) fn prepared(&self, make: impl FnOnce() -> Prepared) -> &Prepared {
+        self.prepared.get_or_init(make)
     }
 }
 
@@ -124,6 +145,11 @@ pub trait Engine: Send + Sync + 'static {
     /// `frames` oldest first; the last one is the frame being localized.
     fn aggregate(&self, frames: &[&Tokens]) -> Result<Tokens, EngineError>;
     fn fuse(&self, pairs: &[(&Tokens, &Tokens)]) -> Result<Vec<FusionOutput>, EngineError>;
+    /// Work done once per floorplan's tokens ahead of its frames, for tokens
+    /// that did not come from `encode_floorplan` (read back from disk): the
+    /// tract engine folds them into their own fusion plan. It may take a
+    /// while (~150 ms on the tiny bundle); call it off the async runtime.
+    fn prepare_floorplan(&self, _tokens: &Tokens) {}
 }
 
 pub type SharedEngine = Arc<dyn Engine>;

@@ -12,7 +12,7 @@ use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
 use super::manifest::Manifest;
-use super::{Engine, EngineError, FusionOutput, ModelSpec, Preprocessed, Tokens};
+use super::{Engine, EngineError, FusionOutput, ModelSpec, Prepared, Preprocessed, Tokens};
 
 type Plan = Arc<TypedRunnableModel>;
 
@@ -67,6 +67,24 @@ pub struct TractEngine {
     image: Stage,
     aggregator: Option<Aggregator>,
     fusion: Stage,
+    /// The fusion stage typed (before optimisation), to fold a floorplan's
+    /// tokens into; None when folding is off (`with_folded_floorplans`).
+    fusion_typed: Option<Arc<TypedModel>>,
+    /// Size of the fusion file: the weights a folded plan holds its own
+    /// packed copy of (an estimate of its bytes with the tokens').
+    fusion_bytes: usize,
+    /// Which engine folded a floorplan's plan (tokens outlive engines in tests).
+    id: u64,
+}
+
+/// A fusion plan with one floorplan's tokens folded in as constants: tract
+/// computes what depends on the plan alone once, when it optimises, and
+/// packs the tokens for its matrix products once, instead of on every frame
+/// (on the tiny bundle 36 % of the fusion stage was packing operands, most of
+/// them the floorplan's). It takes the image tokens only.
+pub(crate) struct BakedFusion {
+    engine: u64,
+    stage: Stage,
 }
 
 impl TractEngine {
@@ -92,17 +110,77 @@ impl TractEngine {
             &[("image", vec![1, 3, si, si])],
             &["image_tokens"],
         )?;
-        let fusion = load_stage(
-            "fusion",
-            &file(&stages.fusion),
-            &[("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, cf])],
-            &["heatmap", "orientation", "kappa"],
-        )?;
+        let fusion_path = file(&stages.fusion);
+        let fusion_inputs = [("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, cf])];
+        let fusion = load_stage("fusion", &fusion_path, &fusion_inputs, FUSION_OUTPUTS)?;
+        let fusion_typed = typed_stage("fusion", load_model("fusion", &fusion_path)?, &dims(&fusion_inputs))?;
+        let fusion_bytes = std::fs::metadata(&fusion_path).map_or(0, |m| m.len() as usize);
         let aggregator = match &stages.sequence_aggregator {
             None => None,
             Some(f) => Some(Aggregator::load(&file(f), spec.max_frames, ki, c)?),
         };
-        Ok(TractEngine { spec, floorplan, image, aggregator, fusion })
+        static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+        let id = NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        Ok(TractEngine {
+            spec,
+            floorplan,
+            image,
+            aggregator,
+            fusion,
+            fusion_typed: Some(Arc::new(fusion_typed)),
+            fusion_bytes,
+            id,
+        })
+    }
+
+    /// Whether each floorplan gets its own fusion plan with its tokens folded
+    /// in (on by default): frames then skip the plan-only work and the
+    /// packing of the plan's tokens, at about 100-200 ms more per
+    /// PutFloorplan and the plan's own copy of the fusion weights per cached
+    /// floorplan. Off: one fusion plan for every floorplan.
+    pub fn with_folded_floorplans(mut self, on: bool) -> Self {
+        if !on {
+            self.fusion_typed = None;
+        }
+        self
+    }
+
+    /// The folded fusion plan of a floorplan's tokens, made on first use
+    /// (PutFloorplan makes it with the tokens) and kept with them. None when
+    /// folding is off or failed (then the shared plan serves; logged once).
+    fn folded<'t>(&self, plan: &'t Tokens) -> Option<&'t Stage> {
+        let typed = self.fusion_typed.as_ref()?;
+        let prepared = plan.prepared(|| match self.fold(typed, plan) {
+            Ok(stage) => Prepared {
+                value: Some(Arc::new(BakedFusion { engine: self.id, stage })),
+                bytes: self.fusion_bytes + plan.rows * plan.dim * std::mem::size_of::<f32>(),
+            },
+            Err(e) => {
+                tracing::warn!(error = %e, "folding a floorplan into the fusion plan failed; the shared plan serves it");
+                Prepared { value: None, bytes: 0 }
+            }
+        });
+        let baked = prepared.value.as_ref()?.downcast_ref::<BakedFusion>()?;
+        (baked.engine == self.id).then_some(&baked.stage)
+    }
+
+    fn fold(&self, typed: &TypedModel, plan: &Tokens) -> Result<Stage, EngineError> {
+        let name = self.fusion.name;
+        let err = |e| EngineError::stage(name, e);
+        expect_shape(name, "floorplan_tokens", plan, self.spec.floorplan_tokens, self.spec.floorplan_dim)?;
+        let mut model = typed.clone();
+        let outlet = model.input_outlets().map_err(err)?[1];
+        let mut patch = TypedModelPatch::default();
+        let konst = patch.add_const("folded_floorplan_tokens", plan.value().into_arc_tensor()).map_err(err)?;
+        patch.shunt_outside(&model, outlet, konst).map_err(err)?;
+        patch.apply(&mut model).map_err(err)?;
+        let image = model.input_outlets().map_err(err)?[0];
+        model.set_input_outlets(&[image]).map_err(err)?;
+        let outputs = positions_typed(name, &model, FUSION_OUTPUTS)?;
+        let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
+        let mut stage = Stage::new(name, plan, outputs);
+        stage.executor = self.fusion.executor.clone();
+        Ok(stage)
     }
 
     /// Runs the matrix products of every stage on one pool of `threads`
@@ -149,6 +227,28 @@ fn load_model(name: &'static str, path: &Path) -> Result<InferenceModel, EngineE
         .map_err(|e| EngineError::stage(name, e))
 }
 
+/// The model's inputs reordered to the order this code feeds them, typed
+/// with `inputs`' shapes.
+fn order_and_type_inputs(
+    name: &'static str,
+    model: &mut InferenceModel,
+    inputs: &[(&str, TVec<TDim>)],
+) -> Result<(), EngineError> {
+    let err = |e| EngineError::stage(name, e);
+    let input_outlets = model.input_outlets().map_err(err)?.to_vec();
+    let names: Vec<&str> = inputs.iter().map(|(n, _)| *n).collect();
+    let at = positions(name, model, &input_outlets, &names)?;
+    if input_outlets.len() != inputs.len() {
+        return Err(EngineError::Stage { stage: name, reason: format!("expects {} inputs", input_outlets.len()) });
+    }
+    let order: Vec<OutletId> = at.iter().map(|i| input_outlets[*i]).collect();
+    model.set_input_outlets(&order).map_err(err)?;
+    for (slot, (_, shape)) in inputs.iter().enumerate() {
+        model.set_input_fact(slot, f32::fact(shape.clone()).into()).map_err(err)?;
+    }
+    Ok(())
+}
+
 /// Positions of the named model inputs (outputs), so a file whose
 /// inputs come in another order still works.
 fn positions(
@@ -170,15 +270,50 @@ fn positions(
         .collect()
 }
 
+const FUSION_OUTPUTS: &[&str] = &["heatmap", "orientation", "kappa"];
+
+fn dims<'a>(inputs: &[(&'a str, Vec<usize>)]) -> Vec<(&'a str, TVec<TDim>)> {
+    inputs.iter().map(|(n, s)| (*n, s.iter().map(|d| d.to_dim()).collect())).collect()
+}
+
+/// A parsed stage with its inputs in `inputs`' order and typed with their
+/// shapes, not yet optimised.
+fn typed_stage(
+    name: &'static str,
+    mut model: InferenceModel,
+    inputs: &[(&str, TVec<TDim>)],
+) -> Result<TypedModel, EngineError> {
+    let err = |e| EngineError::stage(name, e);
+    order_and_type_inputs(name, &mut model, inputs)?;
+    model.into_typed().map_err(err)
+}
+
+/// Output positions of a typed model by name.
+fn positions_typed(name: &'static str, model: &TypedModel, wanted: &[&str]) -> Result<Vec<usize>, EngineError> {
+    let labels: Vec<String> = model
+        .output_outlets()
+        .map_err(|e| EngineError::stage(name, e))?
+        .iter()
+        .map(|o| model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string())
+        .collect();
+    wanted
+        .iter()
+        .map(|w| {
+            labels.iter().position(|l| l == w).ok_or_else(|| EngineError::Stage {
+                stage: name,
+                reason: format!("has no tensor named {w:?} (it has {labels:?})"),
+            })
+        })
+        .collect()
+}
+
 fn load_stage(
     name: &'static str,
     path: &Path,
     inputs: &[(&str, Vec<usize>)],
     outputs: &[&str],
 ) -> Result<Stage, EngineError> {
-    let inputs: Vec<(&str, TVec<TDim>)> =
-        inputs.iter().map(|(n, s)| (*n, s.iter().map(|d| d.to_dim()).collect())).collect();
-    build_stage(name, load_model(name, path)?, &inputs, outputs)
+    build_stage(name, load_model(name, path)?, &dims(inputs), outputs)
 }
 
 /// A parsed stage typed with `inputs`' shapes (symbolic where a dim is),
@@ -190,18 +325,7 @@ fn build_stage(
     outputs: &[&str],
 ) -> Result<Stage, EngineError> {
     let err = |e| EngineError::stage(name, e);
-    let input_outlets = model.input_outlets().map_err(err)?.to_vec();
-    let names: Vec<&str> = inputs.iter().map(|(n, _)| *n).collect();
-    let at = positions(name, &model, &input_outlets, &names)?;
-    if input_outlets.len() != inputs.len() {
-        return Err(EngineError::Stage { stage: name, reason: format!("expects {} inputs", input_outlets.len()) });
-    }
-    // Reorder the model's inputs to the order this code feeds them.
-    let order: Vec<OutletId> = at.iter().map(|i| input_outlets[*i]).collect();
-    model.set_input_outlets(&order).map_err(err)?;
-    for (slot, (_, shape)) in inputs.iter().enumerate() {
-        model.set_input_fact(slot, f32::fact(shape.clone()).into()).map_err(err)?;
-    }
+    order_and_type_inputs(name, &mut model, inputs)?;
     let output_outlets = model.output_outlets().map_err(err)?.to_vec();
     let outputs = positions(name, &model, &output_outlets, outputs)?;
     let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
@@ -321,7 +445,10 @@ impl Engine for TractEngine {
         let input = tensor(self.floorplan.name, &[1, 3, s, s], &plan.data)?;
         let out = self.floorplan.run(tvec![input])?;
         let (k, c) = (self.spec.floorplan_tokens, self.spec.floorplan_dim);
-        tokens(self.floorplan.name, "floorplan_tokens", k, c, out)
+        let tokens = tokens(self.floorplan.name, "floorplan_tokens", k, c, out)?;
+        // the folded fusion plan now, so its cost lands on PutFloorplan, not on a first frame
+        self.folded(&tokens);
+        Ok(tokens)
     }
 
     fn encode_images(&self, frames: &[&Preprocessed]) -> Result<Vec<Tokens>, EngineError> {
@@ -357,6 +484,10 @@ impl Engine for TractEngine {
         tokens(stage.name, "image_tokens", k, c, stage.run(tvec![input.into()])?)
     }
 
+    fn prepare_floorplan(&self, tokens: &Tokens) {
+        self.folded(tokens);
+    }
+
     fn fuse(&self, pairs: &[(&Tokens, &Tokens)]) -> Result<Vec<FusionOutput>, EngineError> {
         let name = self.fusion.name;
         let (ki, kf, c) = (self.spec.image_tokens, self.spec.floorplan_tokens, self.spec.dim);
@@ -368,7 +499,10 @@ impl Engine for TractEngine {
                 // the cached tokens go in as they are held (`Tokens::value`), not copied
                 expect_shape(name, "image_tokens", image, ki, c)?;
                 expect_shape(name, "floorplan_tokens", plan, kf, cf)?;
-                let out = self.fusion.run(tvec![image.value(), plan.value()])?;
+                let out = match self.folded(plan) {
+                    Some(stage) => stage.run(tvec![image.value()])?,
+                    None => self.fusion.run(tvec![image.value(), plan.value()])?,
+                };
                 let heatmap = floats(name, &out[0])?;
                 expect_len(name, "heatmap", heatmap.len(), h * h)?;
                 let orientation = floats(name, &out[1])?;

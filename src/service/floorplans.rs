@@ -245,7 +245,15 @@ impl App {
     ) -> Result<Option<Arc<Tokens>>, ServiceError> {
         let app = self.clone();
         let (k, etag) = (key.clone(), record.etag.clone());
-        let loaded = blocking(move || app.registry.load_tokens(&k, &etag, &app.spec.id)).await?;
+        let loaded = blocking(move || {
+            let loaded = app.registry.load_tokens(&k, &etag, &app.spec.id);
+            if let Ok(Some(t)) = &loaded {
+                // before the cache counts its bytes (a folded fusion plan is counted)
+                app.pool.engine().prepare_floorplan(t);
+            }
+            loaded
+        })
+        .await?;
         let fits = |t: &Tokens| t.rows == self.spec.floorplan_tokens && t.dim == self.spec.floorplan_dim;
         match loaded {
             Ok(Some(t)) if fits(&t) => {

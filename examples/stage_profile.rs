@@ -1,0 +1,145 @@
+//! Where tract spends a stage's time, op by op: one ONNX stage file loaded
+//! the way floorloc's engine loads it (value info ignored, the inputs typed
+//! with concrete shapes, optimised, made runnable), run REPS times on
+//! pseudo-random inputs, each node timed. Prints the ops that took the most
+//! (median per run over the repetitions), grouped by op name and one line
+//! per node, so a graph change can be aimed at what costs and checked
+//! against it.
+//!
+//!     cargo run --release --example stage_profile -- FILE.onnx SHAPE [SHAPE ...] [--reps N] [--top K]
+//!
+//! SHAPE is one input's dims joined by `x`, in the file's input order, e.g.
+//! for the tiny aggregator over 7 frames:
+//!
+//!     stage_profile models/sloft-tiny/sequence_aggregator.onnx 1x7x256x96
+//!     stage_profile models/sloft-tiny/fusion.onnx 1x256x96 1x2304x96
+//!
+//! One thread (the engine's default); timings include the per-node
+//! bookkeeping of a stepwise run, so their sum is a little above a plain run.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::plan::{eval, SimpleState};
+
+fn noise(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn main() -> TractResult<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut reps = 20usize;
+    let mut top = 25usize;
+    let mut baked: Option<usize> = None;
+    let mut positional = Vec::new();
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--reps" => reps = it.next().ok_or_else(|| TractError::msg("--reps needs a value"))?.parse()?,
+            "--const" => baked = Some(it.next().ok_or_else(|| TractError::msg("--const needs a value"))?.parse()?),
+            "--top" => top = it.next().ok_or_else(|| TractError::msg("--top needs a value"))?.parse()?,
+            _ => positional.push(a.clone()),
+        }
+    }
+    let (file, shapes) =
+        positional.split_first().ok_or_else(|| TractError::msg("usage: FILE.onnx SHAPE [SHAPE ...]"))?;
+    let shapes: Vec<Vec<usize>> = shapes
+        .iter()
+        .map(|s| s.split('x').map(|d| d.parse::<usize>()).collect::<Result<Vec<_>, _>>())
+        .collect::<Result<_, _>>()?;
+    let mut model =
+        tract_onnx::onnx().with_ignore_value_info(true).with_ignore_output_shapes(true).model_for_path(file)?;
+    for (slot, shape) in shapes.iter().enumerate() {
+        model.set_input_fact(slot, f32::fact(shape).into())?;
+    }
+    let values: Vec<Tensor> = shapes
+        .iter()
+        .enumerate()
+        .map(|(i, s)| Tensor::from_shape(s, &noise(s.iter().product(), 7 + i as u64)))
+        .collect::<TractResult<_>>()?;
+    let mut typed = model.into_typed()?;
+    if let Some(ci) = baked {
+        // the input becomes a constant of the graph, so tract folds what
+        // depends on it alone and packs it once, at optimisation
+        let outlet = typed.input_outlets()?[ci];
+        let mut patch = TypedModelPatch::default();
+        let k = patch.add_const("baked_input", values[ci].clone())?;
+        patch.shunt_outside(&typed, outlet, k)?;
+        patch.apply(&mut typed)?;
+        let rest: Vec<OutletId> = typed.input_outlets()?.iter().copied().filter(|o| *o != outlet).collect();
+        typed.set_input_outlets(&rest)?;
+    }
+    let t_opt = Instant::now();
+    let plan = typed.into_optimized()?.into_runnable()?;
+    eprintln!("optimised in {:.0} ms", t_opt.elapsed().as_secs_f64() * 1e3);
+    let inputs: TVec<TValue> =
+        values.into_iter().enumerate().filter(|(i, _)| Some(*i) != baked).map(|(_, t)| t.into()).collect();
+
+    let mut per_node: HashMap<usize, Vec<f64>> = HashMap::new();
+    let mut names: HashMap<usize, (String, String)> = HashMap::new();
+    let mut totals = Vec::with_capacity(reps);
+    for rep in 0..=reps {
+        let mut state = SimpleState::new(&plan)?;
+        let mut times: Vec<(usize, f64)> = Vec::new();
+        let t0 = Instant::now();
+        state.run_plan_with_eval(inputs.clone(), |ctx, st, node, input| {
+            let t = Instant::now();
+            let r = eval(ctx, st, node, input);
+            times.push((node.id, t.elapsed().as_secs_f64() * 1e3));
+            if rep == 0 {
+                names.insert(node.id, (node.op().name().to_string(), node.name.clone()));
+            }
+            r
+        })?;
+        let total = t0.elapsed().as_secs_f64() * 1e3;
+        if rep == 0 {
+            continue; // warm-up
+        }
+        totals.push(total);
+        for (id, ms) in times {
+            per_node.entry(id).or_default().push(ms);
+        }
+    }
+    let nodes: Vec<(usize, f64)> = per_node.into_iter().map(|(id, v)| (id, median(v))).collect();
+    let summed: f64 = nodes.iter().map(|(_, ms)| ms).sum();
+    println!(
+        "{file}: {} nodes, median run {:.3} ms (sum of node medians {summed:.3} ms), {reps} runs",
+        nodes.len(),
+        median(totals)
+    );
+    let mut by_op: HashMap<&str, (f64, usize)> = HashMap::new();
+    for (id, ms) in &nodes {
+        let e = by_op.entry(names[id].0.as_str()).or_default();
+        e.0 += ms;
+        e.1 += 1;
+    }
+    let mut by_op: Vec<_> = by_op.into_iter().collect();
+    by_op.sort_by(|a, b| b.1 .0.total_cmp(&a.1 .0));
+    println!("\nby op                              ms      share  nodes");
+    for (op, (ms, n)) in by_op.iter().take(top) {
+        println!("{op:<30} {ms:>8.3} {:>9.1}% {n:>6}", 100.0 * ms / summed);
+    }
+    let mut nodes = nodes;
+    nodes.sort_by(|a, b| b.1.total_cmp(&a.1));
+    println!("\nslowest nodes                                                  ms      share");
+    for (id, ms) in nodes.iter().take(top) {
+        let (op, name) = &names[id];
+        let label = format!("#{id} {op} {name}");
+        println!("{:<60} {ms:>8.3} {:>9.1}%", label.chars().take(60).collect::<String>(), 100.0 * ms / summed);
+    }
+    Ok(())
+}
