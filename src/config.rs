@@ -58,7 +58,7 @@ pub struct Config {
     /// folded in: tract then packs them once instead of on every frame and
     /// computes the plan-only part once. Measured on the tiny bundle
     /// (docs/performance.md, tenth round): fusion 7.8 ms against 11.4 ms a
-    /// frame, for ~150 ms more per PutFloorplan and ~2 MiB more per cached
+    /// frame, for ~170 ms more per PutFloorplan and ~2.8 MiB more per cached
     /// floorplan (estimated as the fusion file plus the tokens, counted against
     /// --cache-mib). `false`: one plan for all.
     #[arg(long, env = "FLOORLOC_FOLD_FLOORPLANS", default_value_t = true, action = clap::ArgAction::Set)]

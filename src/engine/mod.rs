@@ -148,7 +148,7 @@ pub trait Engine: Send + Sync + 'static {
     /// Work done once per floorplan's tokens ahead of its frames, for tokens
     /// that did not come from `encode_floorplan` (read back from disk): the
     /// tract engine folds them into their own fusion plan. It may take a
-    /// while (~150 ms on the tiny bundle); call it off the async runtime.
+    /// while (150-200 ms on the tiny bundle); call it off the async runtime.
     fn prepare_floorplan(&self, _tokens: &Tokens) {}
 }
 
