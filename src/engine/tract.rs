@@ -112,8 +112,9 @@ impl TractEngine {
         )?;
         let fusion_path = file(&stages.fusion);
         let fusion_inputs = [("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, cf])];
-        let fusion = load_stage("fusion", &fusion_path, &fusion_inputs, FUSION_OUTPUTS)?;
-        let fusion_typed = typed_stage("fusion", load_model("fusion", &fusion_path)?, &dims(&fusion_inputs))?;
+        let parsed = load_model("fusion", &fusion_path)?;
+        let fusion = build_stage("fusion", parsed.clone(), &dims(&fusion_inputs), FUSION_OUTPUTS)?;
+        let fusion_typed = typed_stage("fusion", parsed, &dims(&fusion_inputs))?;
         let fusion_bytes = std::fs::metadata(&fusion_path).map_or(0, |m| m.len() as usize);
         let aggregator = match &stages.sequence_aggregator {
             None => None,
