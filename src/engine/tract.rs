@@ -260,6 +260,11 @@ fn positions(
 ) -> Result<Vec<usize>, EngineError> {
     let labels: Vec<String> =
         outlets.iter().map(|o| model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string()).collect();
+    named(name, &labels, wanted)
+}
+
+/// Where each wanted name sits among `labels`.
+fn named(name: &'static str, labels: &[String], wanted: &[&str]) -> Result<Vec<usize>, EngineError> {
     wanted
         .iter()
         .map(|w| {
@@ -297,15 +302,7 @@ fn positions_typed(name: &'static str, model: &TypedModel, wanted: &[&str]) -> R
         .iter()
         .map(|o| model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string())
         .collect();
-    wanted
-        .iter()
-        .map(|w| {
-            labels.iter().position(|l| l == w).ok_or_else(|| EngineError::Stage {
-                stage: name,
-                reason: format!("has no tensor named {w:?} (it has {labels:?})"),
-            })
-        })
-        .collect()
+    named(name, &labels, wanted)
 }
 
 fn load_stage(
