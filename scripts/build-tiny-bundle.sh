@@ -7,6 +7,9 @@
 # On a CPU without bf16 hardware auto means float32, and a step costs more:
 # 0.86 s against 0.27 s on a 2-core Skylake-SP host (about 2.5 hours).
 # FLOORS / WALKS size the training pool (the shipped bundle: 800 x 4).
+# Then the sequence aggregator is trained again, alone, against the frozen
+# stages (retrain_aggregator: AGG_STEPS on an AGG_FLOORS x AGG_WALKS pool);
+# see trainer/README.md, "The pooled aggregator".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
@@ -19,10 +22,17 @@ THREADS="${THREADS:-2}"
 FLOORS="${FLOORS:-800}"
 WALKS="${WALKS:-4}"
 RUN="${RUN:-runs/tiny}"
+AGG_STEPS="${AGG_STEPS:-2000}"
+AGG_FLOORS="${AGG_FLOORS:-3200}"
+AGG_WALKS="${AGG_WALKS:-2}"
 $PY -m floorloc_trainer.train --config tiny --out "$RUN" --steps "$STEPS" --warmup 100 --val-every 200 --ckpt-every 100 --seed 0 --threads "$THREADS" \
   --floors "$FLOORS" --walks "$WALKS" --plan-pretrain "$PLAN_PRETRAIN" --precision "$PRECISION"
 $PY -m floorloc_trainer.evaluate --config tiny --checkpoint "$RUN/last.pt" --out "$RUN/eval.json"
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny --checkpoint "$RUN/last.pt" --evaluation "$RUN/eval.json" \
-  --fixtures --keep-weights --version "${VERSION:-0.5.0}" --out ../models/sloft-tiny
+  --fixtures --keep-weights --version 0.5.0 --out ../models/sloft-tiny
+# 0.6.0's sequence aggregator (the pooled one) trained against the stages just
+# exported, which stay frozen; re-evaluates both modes and rewrites the bundle
+$PY -m floorloc_trainer.retrain_aggregator --bundle ../models/sloft-tiny --out ../models/sloft-tiny \
+  --version "${VERSION:-0.6.0}" --steps "$AGG_STEPS" --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --seed 0 --threads "$THREADS"
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo

@@ -6,7 +6,7 @@ CPU cores and to answer a frame in a few milliseconds in tract.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 
 @dataclass(frozen=True)
@@ -53,11 +53,15 @@ class ModelConfig:
     aggregator_layers: int  # pairs of (spatial, temporal) self-attention layers
     aggregator_heads: int
     aggregator_mlp_ratio: float
+    # "attention": alternating temporal and spatial self-attention (model.SequenceAggregator;
+    # bundles up to 0.5.0); "pooled": every frame pooled into aggregator_summaries tokens,
+    # which the last frame's tokens attend to (model.PooledAggregator)
+    aggregator_kind: str = "attention"
+    aggregator_summaries: int = 4
     yaw_bins: int = 12  # orientation hypotheses per floorplan cell (geometric: = geometry.DIRS)
     # the geometric match (model.Fusion.geometric_match): an experiment, see trainer/README.md
     geometric: bool = False
     # plan side of the geometric match: "conv" (a 1x1 head per cell) or "march" (a predicted
-    # wall map marched along each direction, geo_march_cells cells of 1 cell steps)
     # wall map marched along each direction, geo_march_cells cells of 1 cell steps),
     # or "walls": marched rays of a separately trained wall map at walls_fine cells a side,
     # computed in the floorplan stage (model.PlanWalls) and appended to its tokens
@@ -97,6 +101,19 @@ class ModelConfig:
         return asdict(self)
 
 
+def from_dict(d: dict) -> ModelConfig:
+    """The inverse of ModelConfig.to_dict (a manifest's `config`); fields a
+    dict lacks take their defaults, so older manifests read as they were."""
+    def tuples(cls, values: dict):
+        names = {f.name for f in fields(cls)}
+        return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in names}
+
+    kw = tuples(ModelConfig, d)
+    kw["floorplan"] = EncoderConfig(**tuples(EncoderConfig, d["floorplan"]))
+    kw["image"] = EncoderConfig(**tuples(EncoderConfig, d["image"]))
+    return ModelConfig(**kw)
+
+
 def paper() -> ModelConfig:
     vit = dict(kind="vit", patch=14, dim=768, depth=12, heads=12, registers=4)
     return ModelConfig(
@@ -128,6 +145,16 @@ def tiny() -> ModelConfig:
         aggregator_heads=4,
         aggregator_mlp_ratio=2.0,
     )
+
+
+def tiny_pooled() -> ModelConfig:
+    """`tiny` with the pooled sequence aggregator (model.PooledAggregator):
+    the shape of the shipped sloft-tiny bundle from 0.6.0, whose aggregator
+    was trained against 0.5.0's frozen stages (retrain_aggregator.py). Same
+    name and data as `tiny`."""
+    from dataclasses import replace
+
+    return replace(tiny(), aggregator_kind="pooled")
 
 
 def tiny_geo() -> ModelConfig:
@@ -171,7 +198,7 @@ def tiny_rooms(kind: str):
     return make
 
 
-CONFIGS = {"paper": paper, "tiny": tiny, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
+CONFIGS = {"paper": paper, "tiny": tiny, "tiny-pooled": tiny_pooled, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
            "tiny-walls": tiny_walls, "tiny-yawctx": tiny_yaw_context,
            "tiny-spread": tiny_rooms("spread"), "tiny-attn": tiny_rooms("attn")}
 

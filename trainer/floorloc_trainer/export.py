@@ -24,7 +24,7 @@ from torch import nn
 
 from . import config as configs
 from .geometry import DIRS
-from .model import SLoFT, SelfBlock, count_params
+from .model import PooledAggregator, SLoFT, SelfBlock, count_params
 
 FORMAT_VERSION = 1
 
@@ -207,7 +207,7 @@ def export_form(model: SLoFT) -> SLoFT:
     for the engine that runs it (SelfBlock.fold_norms)."""
     m = copy.deepcopy(model)
     for block in m.modules():
-        if isinstance(block, SelfBlock):
+        if isinstance(block, (SelfBlock, PooledAggregator)):
             block.fold_norms()
     return m
 

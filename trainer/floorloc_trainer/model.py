@@ -86,7 +86,8 @@ class Attention(nn.Module):
             nn.init.zeros_(self.out.weight)
             nn.init.zeros_(self.out.bias)
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, cap: int | None = None) -> torch.Tensor:
+        """cap: an upper bound on a symbolic memory length (softmax)."""
         b, lq, c = x.shape
         lk = memory.shape[1]
         h = self.heads
@@ -94,7 +95,7 @@ class Attention(nn.Module):
         q = self.q(x).reshape(b, lq, h, d).transpose(1, 2)
         k = self.k(memory).reshape(b, lk, h, d).permute(0, 2, 3, 1)
         v = self.v(memory).reshape(b, lk, h, d).transpose(1, 2)
-        att = softmax(torch.matmul(q, k) * (1.0 / math.sqrt(d)), dim=-1)
+        att = softmax(torch.matmul(q, k) * (1.0 / math.sqrt(d)), dim=-1, cap=cap)
         y = torch.matmul(self.drop(att), v).transpose(1, 2).reshape(b, lq, c)
         return self.out(y)
 
@@ -801,6 +802,74 @@ class SequenceAggregator(nn.Module):
         return last
 
 
+class PooledAggregator(nn.Module):
+    """The sequence aggregator written for a frame's cost: every frame is
+    pooled into a few summary tokens (`aggregator_summaries` learned
+    attention poolings over its tokens), and the last frame's tokens attend
+    to the summaries of all frames (its own included), then an MLP; both
+    residual, so an untrained aggregator passes the last frame through.
+
+    What it reads of the past is what the frames show, not where (no
+    relative poses are known, and the same token position of two frames of
+    a walk looks at different things), which is also what the spatial +
+    temporal aggregator (`SequenceAggregator`) could use of them; here the
+    cost is a few matmuls of the last frame's tokens against at most
+    max_frames x summaries memory rows, where that one ran a spatial
+    self-attention over the last frame's tokens and a read over the frames
+    per token position. Summaries carry a learned embedding per pooling and
+    a marker on the last frame's (no order embedding otherwise).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        c, s = cfg.dim, cfg.aggregator_summaries
+        self.max_frames = cfg.max_frames
+        self.summaries = s
+        self.pool = nn.Linear(c, s)  # one pooling score per token and summary
+        self.slot = nn.Parameter(torch.zeros(1, 1, s, c))
+        self.target = nn.Parameter(torch.zeros(1, 1, 1, c))
+        self.ln_q = nn.LayerNorm(c)
+        self.ln_m = nn.LayerNorm(c)
+        self.attn = Attention(c, cfg.aggregator_heads, cfg.dropout, zero_out=True)
+        self.ln2 = nn.LayerNorm(c)
+        self.mlp = Mlp(c, cfg.aggregator_mlp_ratio, cfg.dropout, zero_out=True)
+        self.drop = nn.Dropout(cfg.dropout)
+        nn.init.normal_(self.slot, std=0.02)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        b, m, k, c = frames.shape
+        s = self.summaries
+        # pooling weights over each frame's tokens: [b, m, s, k]
+        w = softmax(self.pool(frames).transpose(2, 3), dim=-1)
+        summ = torch.matmul(w, frames) + self.slot  # [b, m, s, c]
+        summ = torch.cat([summ[:, :-1], summ[:, -1:] + self.target], dim=1)
+        memory = self.ln_m(summ.reshape(b, m * s, c))
+        last = frames[:, -1]
+        x = last + self.drop(self.attn(self.ln_q(last), memory, cap=self.max_frames * s))
+        return x + self.drop(self.mlp(self.ln2(x)))
+
+    @torch.no_grad()
+    def fold_norms(self) -> None:
+        """For export, as SelfBlock.fold_norms: each LayerNorm's scale and
+        shift moved into the linear layers it feeds."""
+        for name, linears in (("ln_q", (self.attn.q,)), ("ln_m", (self.attn.k, self.attn.v)), ("ln2", (self.mlp.fc1,))):
+            ln = getattr(self, name)
+            if not ln.elementwise_affine:
+                continue
+            for lin in linears:
+                lin.bias += lin.weight @ ln.bias
+                lin.weight *= ln.weight
+            setattr(self, name, nn.LayerNorm(ln.normalized_shape, eps=ln.eps, elementwise_affine=False))
+
+
+def make_aggregator(cfg: ModelConfig) -> nn.Module:
+    if cfg.aggregator_kind == "attention":
+        return SequenceAggregator(cfg)
+    if cfg.aggregator_kind == "pooled":
+        return PooledAggregator(cfg)
+    raise ValueError(f"unknown aggregator kind {cfg.aggregator_kind!r}")
+
+
 class SLoFT(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -810,7 +879,7 @@ class SLoFT(nn.Module):
         self.floorplan_encoder = FloorplanWithWalls(cfg) if cfg.plan_walls \
             else make_encoder(cfg.floorplan, context=True)
         self.image_encoder = make_encoder(cfg.image, context=False)
-        self.aggregator = SequenceAggregator(cfg)
+        self.aggregator = make_aggregator(cfg)
         self.fusion = Fusion(cfg)
 
     def forward(self, image: torch.Tensor, floorplan: torch.Tensor):

@@ -13,7 +13,7 @@ from floorloc_trainer.export import export_bundle, load_model, sha256
 from floorloc_trainer.model import SLoFT
 
 
-@pytest.mark.parametrize("name", ["tiny", "tiny-walls"])
+@pytest.mark.parametrize("name", ["tiny", "tiny-pooled", "tiny-walls"])
 def test_tiny_bundle_round_trip(tmp_path, name):
     """tiny-walls: the floorplan stage marches a wall map and appends the
     rays to its tokens (manifest floorplan.dim = dim + 72)."""

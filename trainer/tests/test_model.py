@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -23,19 +25,25 @@ def test_tiny_shapes_follow_the_bundle_contract():
     assert ((kappa > 0) & (kappa < 1)).all()
 
 
-def test_aggregator_starts_as_identity_and_accepts_one_to_seven_frames():
-    cfg = config.tiny()
+KINDS = ["attention", "pooled"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_aggregator_starts_as_identity_and_accepts_one_to_seven_frames(kind):
+    cfg = replace(config.tiny(), aggregator_kind=kind)
     m = SLoFT(cfg).eval()
     for frames in (1, 4, 7):
         x = torch.randn(1, frames, cfg.image.tokens, cfg.dim)
         with torch.no_grad():
             y = m.aggregator(x)
-        # only the target marker (zero at init) is added to the last frame
+        # residual branches start at zero (and the attention aggregator's
+        # target marker too): the last frame passes through
         assert torch.allclose(y, x[:, -1], atol=1e-6)
 
 
-def test_aggregator_mixes_frames_once_trained():
-    cfg = config.tiny()
+@pytest.mark.parametrize("kind", KINDS)
+def test_aggregator_mixes_frames_once_trained(kind):
+    cfg = replace(config.tiny(), aggregator_kind=kind)
     m = SLoFT(cfg).eval()
     for p in m.aggregator.parameters():
         torch.nn.init.normal_(p, std=0.05)
@@ -215,3 +223,23 @@ def test_room_context_starts_as_the_plain_encoder():
     spread = make_encoder(config.get("tiny-spread").floorplan, context=True).eval()
     spread.load_state_dict(plain.state_dict(), strict=False)
     assert torch.allclose(spread(x), plain(x))
+
+
+def test_pooled_aggregator_folds_its_norms_exactly_and_reads_only_summaries_of_the_past():
+    cfg = replace(config.tiny(), aggregator_kind="pooled")
+    agg = SLoFT(cfg).aggregator.eval()
+    for p in agg.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    xs = [torch.randn(1, m, cfg.image.tokens, cfg.dim) for m in (1, 4, 7)]
+    with torch.no_grad():
+        before = [agg(x) for x in xs]
+        agg.fold_norms()
+        after = [agg(x) for x in xs]
+        # a permutation of an earlier frame's tokens leaves its summaries, so the answer, as they were
+        x = xs[2].clone()
+        x[:, 0] = x[:, 0, torch.randperm(cfg.image.tokens)]
+        permuted = agg(x)
+    for b, a in zip(before, after):
+        assert (b - a).abs().max() < 1e-5
+    assert (permuted - after[2]).abs().max() < 1e-5
+    assert not any(isinstance(m, torch.nn.LayerNorm) and m.elementwise_affine for m in agg.modules())

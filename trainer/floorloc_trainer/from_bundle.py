@@ -1,0 +1,138 @@
+"""A bundle's stages back in PyTorch, read from their ONNX files.
+
+The fusion stage of a bundle is rebuilt as the `model.Fusion` module it was
+exported from, with the weights the ONNX file holds, so that a new sequence
+aggregator can be trained against the shipped fusion (`retrain_aggregator`)
+when the bundle's training checkpoint is gone. The encoders need no
+gradients there and run in onnxruntime (`OrtStage`).
+
+What the exporter changed is undone exactly:
+
+- a linear layer with a bias is a MatMul with its weight transposed (an
+  anonymous constant), then an Add of the named bias: the constant is
+  found through that Add;
+- a 3x3 conv followed by BatchNorm was folded into one conv with a bias
+  (`<conv>.weight` and `<conv>.weight_bias`): the BatchNorm becomes the
+  identity with that bias as its shift (mean 0, variance 1 - eps, scale 1),
+  the same function in eval mode;
+- the key bias of a folded single-query attention cancels in its softmax
+  (`model.Attention.forward_folded`) and is not in the file: it is zero.
+
+`fusion_from_onnx` checks the rebuilt module against onnxruntime on random
+inputs before it returns.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from onnx import numpy_helper
+
+from . import config as configs
+from .model import Fusion, SelfBlock
+
+
+def _matmul_weights(graph) -> dict[str, np.ndarray]:
+    """Named bias -> the transposed weight constant of the MatMul it is added to."""
+    inits = {i.name: i for i in graph.initializer}
+    producer = {o: n for n in graph.node for o in n.output}
+    out = {}
+    for n in graph.node:
+        if n.op_type != "Add":
+            continue
+        bias = next((i for i in n.input if i.startswith("m.") and i.endswith(".bias")), None)
+        other = next((i for i in n.input if i != bias), None)
+        mm = producer.get(other)
+        if bias is None or mm is None or mm.op_type != "MatMul":
+            continue
+        w = next((i for i in mm.input if i in inits and not i.startswith("m.")), None)
+        if w is not None:
+            out[bias[2:-len(".bias")] + ".weight"] = numpy_helper.to_array(inits[w]).T
+    return out
+
+
+def load_state(module: torch.nn.Module, path: Path) -> list[str]:
+    """Loads an exported stage's weights into module (the stage's `m`);
+    returns the parameters the file does not hold (left as they are)."""
+    graph = onnx.load(str(path)).graph
+    named = {i.name[2:]: numpy_helper.to_array(i) for i in graph.initializer if i.name.startswith("m.")}
+    named |= _matmul_weights(graph)
+    sd = module.state_dict()
+    new, missing = {}, []
+    for k, v in sd.items():
+        if k in named:
+            a = named[k]
+            if tuple(a.shape) != tuple(v.shape):  # a 1x1 conv written as a matmul
+                a = a.reshape(v.shape)
+            new[k] = torch.from_numpy(np.array(a, dtype=np.float32)).to(v.dtype)
+            continue
+        bn, _, field = k.rpartition(".")
+        conv = bn.rsplit(".", 1)[0] + ".0.weight"
+        if field in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked") \
+                and conv[:-len(".weight")] + ".weight_bias" in named:
+            eps = next(m for n, m in module.named_modules() if n == bn).eps
+            folded_bias = named[conv[:-len(".weight")] + ".weight_bias"]
+            new[k] = {"weight": torch.ones_like(v), "bias": torch.from_numpy(folded_bias).to(v.dtype),
+                      "running_mean": torch.zeros_like(v), "running_var": torch.full_like(v, 1.0 - eps),
+                      "num_batches_tracked": v}[field]
+            continue
+        missing.append(k)
+        new[k] = v
+    module.load_state_dict(new)
+    return missing
+
+
+class OrtStage:
+    """An ONNX stage in onnxruntime, called like a module on torch tensors."""
+
+    def __init__(self, path: Path, threads: int = 0):
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+        self.sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.input = self.sess.get_inputs()[0].name
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.from_numpy(self.sess.run(None, {self.input: x.detach().numpy().astype(np.float32)})[0])
+
+
+def bundle_config(bundle: Path):
+    """The model configuration a bundle's manifest records."""
+    m = json.loads((bundle / "manifest.json").read_text())
+    return configs.from_dict(m["config"]), m
+
+
+def fusion_from_onnx(bundle: Path, cfg=None, check: bool = True) -> Fusion:
+    """The bundle's fusion stage as a `model.Fusion` in eval mode (its
+    DecoderLayers were never folded; `export.export_form` folds SelfBlocks
+    only, which fusion has none of)."""
+    cfg = cfg or bundle_config(bundle)[0]
+    fusion = Fusion(cfg)
+    assert not any(isinstance(b, SelfBlock) for b in fusion.modules())
+    missing = load_state(fusion, bundle / "fusion.onnx")
+    unexpected = [k for k in missing if not k.endswith("k.bias")]
+    if unexpected:
+        raise ValueError(f"fusion.onnx holds no value for {unexpected}")
+    for k in missing:  # cancels in the softmax; zero as in a fresh export
+        dict(fusion.named_parameters())[k].data.zero_()
+    fusion.eval()
+    if check:
+        g = torch.Generator().manual_seed(0)
+        img = torch.randn(2, cfg.image.tokens, cfg.dim, generator=g)
+        plan = torch.randn(2, cfg.floorplan.tokens, cfg.dim, generator=g)
+        import onnxruntime as ort
+
+        sess = ort.InferenceSession(str(bundle / "fusion.onnx"), providers=["CPUExecutionProvider"])
+        ref = sess.run(None, {"image_tokens": img.numpy(), "floorplan_tokens": plan.numpy()})
+        with torch.no_grad():
+            got = fusion(img, plan)
+        worst = max(float(np.abs(r - t.numpy()).max()) for r, t in zip(ref, got))
+        if worst > 1e-3:
+            raise ValueError(f"the rebuilt fusion differs from fusion.onnx by {worst}")
+    return fusion

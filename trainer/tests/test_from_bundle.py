@@ -1,0 +1,42 @@
+"""The shipped bundle's fusion stage, rebuilt in PyTorch from its ONNX file,
+answers what the PyTorch model that exported it answered (its fixtures)."""
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from floorloc_trainer import config
+from floorloc_trainer.from_bundle import bundle_config, fusion_from_onnx
+
+BUNDLE = Path(__file__).resolve().parents[2] / "models" / "sloft-tiny"
+
+
+def fixture(name):
+    doc = json.loads((BUNDLE / "fixtures" / "fixtures.json").read_text())["tensors"][name]
+    return torch.from_numpy(np.fromfile(BUNDLE / "fixtures" / doc["file"], dtype="<f4").reshape(doc["shape"]))
+
+
+def test_manifest_config_reads_back_as_the_config_it_was_written_from():
+    cfg, _ = bundle_config(BUNDLE)
+    assert config.from_dict(cfg.to_dict()) == cfg
+    # fields a manifest predates take their defaults
+    d = config.tiny().to_dict()
+    del d["aggregator_kind"], d["aggregator_summaries"]
+    assert config.from_dict(d) == config.tiny()
+
+
+def test_rebuilt_fusion_matches_the_pytorch_fixtures():
+    fusion = fusion_from_onnx(BUNDLE)
+    it, fpt = fixture("image_tokens"), fixture("floorplan_tokens")
+    with torch.no_grad():
+        heat, orient, kappa = fusion(it, fpt.expand(it.shape[0], -1, -1))
+        seq = fusion(fixture("aggregated_tokens"), fpt)
+    assert (heat - fixture("heatmap")).abs().max() < 1e-4
+    assert (orient - fixture("orientation")).abs().max() < 1e-5
+    assert (kappa - fixture("kappa")).abs().max() < 1e-5
+    assert (seq[0] - fixture("seq_heatmap")).abs().max() < 1e-4
+    # and it is differentiable in its inputs (what retrain_aggregator needs)
+    x = it[:1].clone().requires_grad_(True)
+    fusion(x, fpt)[0].logsumexp(dim=(1, 2, 3)).sum().backward()
+    assert x.grad is not None and x.grad.abs().sum() > 0
