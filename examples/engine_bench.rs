@@ -10,7 +10,9 @@
 //! input stops it. STAGE is floorplan_encoder, image_encoder,
 //! sequence_aggregator (max_frames frames; `sequence_aggregator@N` for N
 //! frames), fusion (the floorplan's tokens folded into its own plan, as the
-//! server runs it), fusion_shared (one plan for every floorplan), or postprocess (the
+//! server runs it), fusion_shared (one plan for every floorplan), fold (folding a
+//! floorplan's tokens into its own fusion plan, which the server's encode_floorplan
+//! does after the stage; floorplan_encoder times the stage alone), or postprocess (the
 //! server's post-processing of the fusion stage's answer on these inputs).
 //!
 //!     cargo run --release --example engine_bench -- models/sloft-tiny [THREADS]
@@ -70,7 +72,15 @@ impl Inputs {
 fn run_stage(engine: &TractEngine, shared: &TractEngine, inputs: &Inputs, stage: &str) -> Result<(), String> {
     let r = match stage {
         "fusion_shared" => shared.fuse(&[(&inputs.frame_tokens[0], &inputs.plan_tokens)]).map(drop),
-        "floorplan_encoder" => engine.encode_floorplan(&inputs.plan).map(drop),
+        // the stage alone (the service's encode_floorplan also folds the fusion plan: `fold`)
+        "floorplan_encoder" => engine.run_floorplan_stage(&inputs.plan).map(drop),
+        "fold" => {
+            // fresh tokens each time: a prepared plan is kept with its tokens
+            let spec = engine.spec();
+            let t = Tokens::new(spec.floorplan_tokens, spec.floorplan_dim, inputs.plan_tokens.data().to_vec());
+            engine.prepare_floorplan(&t);
+            Ok(())
+        }
         "image_encoder" => engine.encode_images(&[&inputs.frame]).map(drop),
         "sequence_aggregator" => engine.aggregate(&inputs.frame_tokens.iter().collect::<Vec<_>>()).map(drop),
         s if s.starts_with("sequence_aggregator@") => {

@@ -88,6 +88,17 @@ pub(crate) struct BakedFusion {
 }
 
 impl TractEngine {
+    /// The floorplan stage alone: its tokens, without the folded fusion plan
+    /// that `encode_floorplan` also builds (what the engine benchmark times
+    /// against onnxruntime's run of the same file).
+    pub fn run_floorplan_stage(&self, plan: &Preprocessed) -> Result<Tokens, EngineError> {
+        let s = self.spec.floorplan_size;
+        let input = tensor(self.floorplan.name, &[1, 3, s, s], &plan.data)?;
+        let out = self.floorplan.run(tvec![input])?;
+        let (k, c) = (self.spec.floorplan_tokens, self.spec.floorplan_dim);
+        tokens(self.floorplan.name, "floorplan_tokens", k, c, out)
+    }
+
     pub fn load(dir: &Path) -> Result<Self, EngineError> {
         let manifest = Manifest::load(dir)?;
         let spec = manifest.spec(dir)?;
@@ -439,11 +450,7 @@ impl Engine for TractEngine {
     }
 
     fn encode_floorplan(&self, plan: &Preprocessed) -> Result<Tokens, EngineError> {
-        let s = self.spec.floorplan_size;
-        let input = tensor(self.floorplan.name, &[1, 3, s, s], &plan.data)?;
-        let out = self.floorplan.run(tvec![input])?;
-        let (k, c) = (self.spec.floorplan_tokens, self.spec.floorplan_dim);
-        let tokens = tokens(self.floorplan.name, "floorplan_tokens", k, c, out)?;
+        let tokens = self.run_floorplan_stage(plan)?;
         // the folded fusion plan now, so its cost lands on PutFloorplan, not on a first frame
         self.folded(&tokens);
         Ok(tokens)
