@@ -6,7 +6,7 @@ CPU cores and to answer a frame in a few milliseconds in tract.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 
 
 @dataclass(frozen=True)

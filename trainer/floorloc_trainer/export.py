@@ -24,7 +24,7 @@ from torch import nn
 
 from . import config as configs
 from .geometry import DIRS
-from .model import PooledAggregator, SLoFT, SelfBlock, count_params
+from .model import SLoFT, count_params, fold_all_norms
 
 FORMAT_VERSION = 1
 
@@ -205,11 +205,7 @@ def main(argv=None):
 def export_form(model: SLoFT) -> SLoFT:
     """A copy of the model as it is exported: the same function, written
     for the engine that runs it (SelfBlock.fold_norms)."""
-    m = copy.deepcopy(model)
-    for block in m.modules():
-        if isinstance(block, (SelfBlock, PooledAggregator)):
-            block.fold_norms()
-    return m
+    return fold_all_norms(copy.deepcopy(model))
 
 
 def export_bundle(model: SLoFT, out: Path, meta: dict, evaluation: dict | None = None, fixtures: bool = False,

@@ -70,6 +70,30 @@ def log_softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
     return x - torch.logsumexp(x, dim=dim, keepdim=True)
 
 
+@torch.no_grad()
+def fold_layer_norms(module: nn.Module, pairs) -> None:
+    """For export: each named LayerNorm of module moves its scale and shift
+    into the linear layers it feeds (LN(x) W^T + b = n(x) (W diag g)^T +
+    (b + W s), n(x) the normalised x) and is left without them. The same
+    function; a LayerNorm folded already is skipped."""
+    for name, linears in pairs:
+        ln = getattr(module, name)
+        if not ln.elementwise_affine:
+            continue
+        for lin in linears:
+            lin.bias += lin.weight @ ln.bias
+            lin.weight *= ln.weight
+        setattr(module, name, nn.LayerNorm(ln.normalized_shape, eps=ln.eps, elementwise_affine=False))
+
+
+def fold_all_norms(model: nn.Module) -> nn.Module:
+    """Every block of model that folds its LayerNorms, folded (in place)."""
+    for block in list(model.modules()):
+        if isinstance(block, (SelfBlock, PooledAggregator)):
+            block.fold_norms()
+    return model
+
+
 class Attention(nn.Module):
     """Multi-head attention with explicit matmuls (exports to plain ONNX ops)."""
 
@@ -174,14 +198,7 @@ class SelfBlock(nn.Module):
         function; tract then does not apply a broadcast scale and shift to
         every token (0.75 ms of the aggregator's 7.7 over seven frames).
         A second call changes nothing."""
-        for name, linears in (("ln1", (self.attn.q, self.attn.k, self.attn.v)), ("ln2", (self.mlp.fc1,))):
-            ln = getattr(self, name)
-            if not ln.elementwise_affine:  # folded already
-                continue
-            for lin in linears:
-                lin.bias += lin.weight @ ln.bias
-                lin.weight *= ln.weight
-            setattr(self, name, nn.LayerNorm(ln.normalized_shape, eps=ln.eps, elementwise_affine=False))
+        fold_layer_norms(self, (("ln1", (self.attn.q, self.attn.k, self.attn.v)), ("ln2", (self.mlp.fc1,))))
 
     def forward_query(self, x: torch.Tensor, memory: torch.Tensor, cap: int | None = None) -> torch.Tensor:
         """The block for the rows x only, attending over memory (which holds
@@ -852,14 +869,8 @@ class PooledAggregator(nn.Module):
     def fold_norms(self) -> None:
         """For export, as SelfBlock.fold_norms: each LayerNorm's scale and
         shift moved into the linear layers it feeds."""
-        for name, linears in (("ln_q", (self.attn.q,)), ("ln_m", (self.attn.k, self.attn.v)), ("ln2", (self.mlp.fc1,))):
-            ln = getattr(self, name)
-            if not ln.elementwise_affine:
-                continue
-            for lin in linears:
-                lin.bias += lin.weight @ ln.bias
-                lin.weight *= ln.weight
-            setattr(self, name, nn.LayerNorm(ln.normalized_shape, eps=ln.eps, elementwise_affine=False))
+        fold_layer_norms(self, (("ln_q", (self.attn.q,)), ("ln_m", (self.attn.k, self.attn.v)),
+                                ("ln2", (self.mlp.fc1,))))
 
 
 def make_aggregator(cfg: ModelConfig) -> nn.Module:

@@ -34,13 +34,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import world
 from .data import frames_to_tensor
 from .evaluate import run as evaluate_run
-from .export import check_onnxruntime, export_form, export_stage, sha256
+from .export import check_onnxruntime, export_stage, sha256
 from .from_bundle import OrtStage, bundle_config, fusion_from_onnx
 from .losses import focal_heatmap_loss, gaussian_target, heatmap_cross_entropy, von_mises_nll
-from .model import count_params, make_aggregator
+from .model import count_params, fold_all_norms, make_aggregator
 from .train import cached, load_or_build_pool, lr_at
 
 
@@ -229,12 +228,7 @@ def write_bundle(src: Path, out: Path, agg, meta: dict, evaluation: dict, fusion
     with tempfile.TemporaryDirectory() as tmp:
         stage_dir = Path(tmp) / "bundle"
         shutil.copytree(src, stage_dir)
-        folded = copy.deepcopy(agg)
-        if hasattr(folded, "fold_norms"):
-            folded.fold_norms()
-        for b in folded.modules():  # an "attention" aggregator folds per block
-            if b is not folded and hasattr(b, "fold_norms"):
-                b.fold_norms()
+        folded = fold_all_norms(copy.deepcopy(agg))
         c, ki = new_cfg.dim, new_cfg.image.tokens
         frames = torch.export.Dim("frames", min=1, max=new_cfg.max_frames)
         ex = (torch.randn(1, 3, ki, c),)
