@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from floorloc_trainer import config
-from floorloc_trainer.export import export_bundle, load_model, sha256
+from floorloc_trainer.export import export_bundle, export_form, export_stage, load_model, sha256, stage_specs
 from floorloc_trainer.model import SLoFT
 
 
-@pytest.mark.parametrize("name", ["tiny", "tiny-pooled", "tiny-walls"])
+@pytest.mark.parametrize("name", ["tiny", "tiny-walls"])
 def test_tiny_bundle_round_trip(tmp_path, name):
     """tiny-walls: the floorplan stage marches a wall map and appends the
     rays to its tokens (manifest floorplan.dim = dim + 72)."""
@@ -62,3 +62,24 @@ def test_tiny_bundle_round_trip(tmp_path, name):
             ref = model.aggregator(torch.from_numpy(frames)).numpy()
         assert agg.shape == (1, cfg.image.tokens, cfg.dim)
         assert np.abs(agg - ref).max() < 1e-4
+
+
+def test_pooled_aggregator_stage_round_trip(tmp_path):
+    """The pooled aggregator (bundle 0.6.0's) exported alone, in the form
+    the bundle holds (LayerNorms folded), against the model as trained, at
+    every frame count."""
+    torch.manual_seed(0)
+    model = SLoFT(config.get("tiny-pooled"))
+    for p in model.aggregator.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    model.eval()
+    module, ex, inputs, outputs, dyn = stage_specs(export_form(model))["sequence_aggregator"]
+    path = export_stage("sequence_aggregator", module, ex, inputs, outputs, dyn, tmp_path)
+    sess = ort.InferenceSession(str(path))
+    cfg = model.cfg
+    for m in range(1, cfg.max_frames + 1):
+        frames = np.random.default_rng(m).normal(size=(1, m, cfg.image.tokens, cfg.dim)).astype(np.float32)
+        (agg,) = sess.run(None, {"frame_tokens": frames})
+        with torch.no_grad():
+            ref = model.aggregator(torch.from_numpy(frames)).numpy()
+        assert np.abs(agg - ref).max() < 1e-4, m
