@@ -127,6 +127,12 @@ impl ModelSpec {
         self.max_frames > 0
     }
 
+    /// Whether floorplan tokens of this shape are this model's (tokens
+    /// persisted by another model are not).
+    pub fn fits_floorplan(&self, rows: usize, dim: usize) -> bool {
+        rows == self.floorplan_tokens && dim == self.floorplan_dim
+    }
+
     /// Turns the raw (sigmoid) kappa head output into the concentration.
     pub fn concentration(&self, raw: f64) -> f64 {
         self.kappa_offset + self.kappa_scale * raw

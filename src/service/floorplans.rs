@@ -10,7 +10,7 @@ use super::{blocking, App, ServiceError};
 use crate::auth::Principal;
 use crate::engine::decode::decode;
 use crate::engine::preprocess::preprocess;
-use crate::engine::{ModelSpec, Tokens};
+use crate::engine::Tokens;
 use crate::floorplans::{CacheKey, FloorplanKey, Record};
 use crate::infer::{Permit, StageTimes};
 use crate::world::WorldTransform;
@@ -245,11 +245,10 @@ impl App {
     ) -> Result<Option<Arc<Tokens>>, ServiceError> {
         let app = self.clone();
         let (k, etag) = (key.clone(), record.etag.clone());
-        let fits = |spec: &ModelSpec, t: &Tokens| t.rows == spec.floorplan_tokens && t.dim == spec.floorplan_dim;
         let loaded = blocking(move || {
             let loaded = app.registry.load_tokens(&k, &etag, &app.spec.id);
             if let Ok(Some(t)) = &loaded {
-                if fits(&app.spec, t) {
+                if app.spec.fits_floorplan(t.rows, t.dim) {
                     // before the cache counts its bytes (a folded fusion plan is counted)
                     app.pool.engine().prepare_floorplan(t);
                 }
@@ -257,7 +256,7 @@ impl App {
             loaded
         })
         .await?;
-        let fits = |t: &Tokens| fits(&self.spec, t);
+        let fits = |t: &Tokens| self.spec.fits_floorplan(t.rows, t.dim);
         match loaded {
             Ok(Some(t)) if fits(&t) => {
                 self.metrics.token_loads.with_label_values(&["disk"]).inc();

@@ -71,11 +71,10 @@ def load_state(module: torch.nn.Module, path: Path) -> list[str]:
             new[k] = torch.from_numpy(np.array(a, dtype=np.float32)).to(v.dtype)
             continue
         bn, _, field = k.rpartition(".")
-        conv = bn.rsplit(".", 1)[0] + ".0.weight"
-        if field in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked") \
-                and conv[:-len(".weight")] + ".weight_bias" in named:
-            eps = next(m for n, m in module.named_modules() if n == bn).eps
-            folded_bias = named[conv[:-len(".weight")] + ".weight_bias"]
+        folded = bn.rsplit(".", 1)[0] + ".0.weight_bias"  # conv_bn: [conv, BatchNorm, ReLU]
+        if folded in named:
+            eps = module.get_submodule(bn).eps
+            folded_bias = named[folded]
             new[k] = {"weight": torch.ones_like(v), "bias": torch.from_numpy(folded_bias).to(v.dtype),
                       "running_mean": torch.zeros_like(v), "running_var": torch.full_like(v, 1.0 - eps),
                       "num_batches_tracked": v}[field]
@@ -119,8 +118,9 @@ def fusion_from_onnx(bundle: Path, cfg=None, check: bool = True) -> Fusion:
     unexpected = [k for k in missing if not k.endswith("k.bias")]
     if unexpected:
         raise ValueError(f"fusion.onnx holds no value for {unexpected}")
+    params = dict(fusion.named_parameters())
     for k in missing:  # cancels in the softmax; zero as in a fresh export
-        dict(fusion.named_parameters())[k].data.zero_()
+        params[k].data.zero_()
     fusion.eval()
     if check:
         g = torch.Generator().manual_seed(0)

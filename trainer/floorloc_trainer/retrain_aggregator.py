@@ -100,7 +100,8 @@ def quick_val(agg, fusion, plans, frames, pool) -> dict:
     return res
 
 
-def train(args, cfg, fusion, stages) -> tuple[torch.nn.Module, dict]:
+def train(args, cfg, fusion, stages):
+    """Returns the trained aggregator (eval mode), its configuration and the run's meta."""
     from tqdm import tqdm
 
     t0 = time.time()
@@ -159,7 +160,7 @@ def train(args, cfg, fusion, stages) -> tuple[torch.nn.Module, dict]:
             "data_minutes": round(data_minutes, 1), "threads": torch.get_num_threads(),
             "frozen": "floorplan_encoder, image_encoder and fusion of the bundle it was trained against",
             "history": history}
-    return agg, meta | {"config": new_cfg}
+    return agg, new_cfg, meta
 
 
 @torch.no_grad()
@@ -222,9 +223,8 @@ def keep_weights(bundle: Path, manifest: dict, agg, cfg, meta: dict) -> None:
         "use": "model.make_aggregator(config.from_dict(meta['config'])).load_state_dict(aggregator)"}
 
 
-def write_bundle(src: Path, out: Path, agg, meta: dict, evaluation: dict, fusion, version: str) -> dict:
+def write_bundle(src: Path, out: Path, agg, new_cfg, meta: dict, evaluation: dict, fusion, version: str) -> dict:
     """src's bundle with this aggregator, into out (which may be src)."""
-    new_cfg = meta.pop("config")
     with tempfile.TemporaryDirectory() as tmp:
         stage_dir = Path(tmp) / "bundle"
         shutil.copytree(src, stage_dir)
@@ -286,9 +286,9 @@ def main(argv=None):
     fusion = fusion_from_onnx(bundle, cfg)
     fusion.requires_grad_(False)
     stages = Stages(bundle, cfg, None, fusion, args.threads)
-    agg, meta = train(args, cfg, fusion, stages)
+    agg, new_cfg, meta = train(args, cfg, fusion, stages)
     if args.save:
-        torch.save({"aggregator": agg.state_dict(), "meta": meta | {"config": meta["config"].to_dict()}}, args.save)
+        torch.save({"aggregator": agg.state_dict(), "meta": meta | {"config": new_cfg.to_dict()}}, args.save)
     stages.aggregator = agg
     pool = load_or_build_pool("test", args.test_floors, cfg, args.test_walks, Path(args.cache) if args.cache else None)
     t = time.time()
@@ -301,7 +301,7 @@ def main(argv=None):
     old = manifest.get("evaluation") or {}
     if old.get("single"):
         print("the bundle's own single-frame figures:", json.dumps(old["single"]))
-    write_bundle(bundle, Path(args.out), agg, meta, evaluation, fusion, args.version)
+    write_bundle(bundle, Path(args.out), agg, new_cfg, meta, evaluation, fusion, args.version)
 
 
 if __name__ == "__main__":
