@@ -18,6 +18,16 @@ pub enum LogFormat {
     Json,
 }
 
+/// How the inference threads yield the CPU to the rest of the process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum WorkerScheduling {
+    /// Linux SCHED_IDLE: any other runnable thread of the server (or of the
+    /// host, within the same cgroup) runs first, at once.
+    Idle,
+    /// The normal policy, `--worker-niceness` steps lower.
+    Nice,
+}
+
 #[derive(Debug, Clone, Args)]
 pub struct Config {
     /// gRPC address. Use 0.0.0.0:50051 to serve other machines.
@@ -81,11 +91,22 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_SHED_MS", default_value_t = 1000)]
     pub shed_ms: u64,
 
-    /// Nice steps added to the inference threads and the intra-op pool's
-    /// (Linux, 0..=19; capped at nice 19). They can fill every core; a
-    /// lower priority lets the threads that answer refusals, health checks
-    /// and metrics scrapes run at once instead of waiting for a time slice.
-    /// 0 leaves them at the server's priority.
+    /// The scheduling of the inference threads and the intra-op pool's
+    /// (Linux). They can fill every core, and the threads that answer
+    /// refusals, health checks and metrics scrapes must not wait behind them
+    /// for a time slice. `idle` (SCHED_IDLE) lets every other thread run
+    /// first, at once: at 10x overload a refusal's p99 was 3.2-3.7 ms
+    /// against 5.7-5.8 ms at nice 5 (docs/performance.md, twelfth round). In
+    /// a container or a systemd unit the policy acts within its own cgroup,
+    /// so the model still gets the cgroup's share of the host; on a host
+    /// shared with other CPU-bound processes in one cgroup, `nice` keeps
+    /// the threads competing for the CPU.
+    #[arg(long, env = "FLOORLOC_WORKER_SCHEDULING", value_enum, default_value_t = WorkerScheduling::Idle)]
+    pub worker_scheduling: WorkerScheduling,
+
+    /// With `--worker-scheduling nice`: nice steps added to the inference
+    /// threads (0..=19; capped at nice 19; 0 leaves them at the server's
+    /// priority). Unused with `idle`.
     #[arg(long, env = "FLOORLOC_WORKER_NICENESS", default_value_t = 5)]
     pub worker_niceness: i32,
 
@@ -197,6 +218,14 @@ impl Config {
         config
     }
 
+    /// What the inference threads run at.
+    pub fn worker_priority(&self) -> crate::infer::WorkerPriority {
+        match self.worker_scheduling {
+            WorkerScheduling::Idle => crate::infer::WorkerPriority::Idle,
+            WorkerScheduling::Nice => crate::infer::WorkerPriority::Nice(self.worker_niceness),
+        }
+    }
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         let fail = |m: &str| Err(ConfigError(m.to_string()));
         if self.intra_op_threads == 0 {
@@ -282,6 +311,8 @@ mod tests {
         assert_eq!(c.shed_ms, 1000);
         assert_eq!(c.intra_op_threads, 1);
         assert_eq!(c.worker_niceness, 5);
+        assert_eq!(c.worker_scheduling, WorkerScheduling::Idle);
+        assert_eq!(c.worker_priority(), crate::infer::WorkerPriority::Idle);
         assert!(c.preload_tokens);
         assert_eq!(c.frame_limits().max_bytes, 8 * MIB);
     }

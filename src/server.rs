@@ -171,13 +171,13 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     let metrics_listener = bind(config.metrics_listen).await?;
     let model = config.model.clone();
     let started = std::time::Instant::now();
-    let (threads, niceness, fold) = (config.intra_op_threads, config.worker_niceness, config.fold_floorplans);
+    let (threads, priority, fold) = (config.intra_op_threads, config.worker_priority(), config.fold_floorplans);
     // Loaded on a thread of its own, lowered like the inference threads: the
     // intra-op pool's threads start here and inherit its priority (the
     // blocking pool's threads go on serving floorplan decoding and storage at full priority).
     let (loaded_tx, loaded) = tokio::sync::oneshot::channel();
     std::thread::Builder::new().name("floorloc-load".into()).spawn(move || {
-        crate::infer::lower_priority(niceness);
+        crate::infer::lower_priority(priority);
         let _ = loaded_tx
             .send(TractEngine::load(&model).map(|e| e.with_intra_op_threads(threads).with_folded_floorplans(fold)));
     })?;

@@ -32,6 +32,10 @@ impl Shared {
     fn skip(&self) {
         self.rec.lock().unwrap_or_else(|p| p.into_inner()).client_skipped += 1;
     }
+
+    fn sent_late(&self, lag: Duration) {
+        self.rec.lock().unwrap_or_else(|p| p.into_inner()).send_lag(lag);
+    }
 }
 
 /// Hands out request slots until the count or the deadline is reached.
@@ -118,10 +122,37 @@ async fn closed_stream(mut client: Client, budget: Arc<Budget>, frames: Frames, 
 }
 
 /// The planned send times: `start + k * period` up to the count or deadline.
-fn planned(plan: &Plan, start: Instant, period: Duration) -> impl Iterator<Item = Instant> {
+fn planned(plan: &Plan, start: Instant, period: Duration) -> impl Iterator<Item = Instant> + Send + 'static {
     let deadline = start + plan.duration;
     let limit = plan.requests.unwrap_or(u64::MAX);
     (0..limit).map(move |k| start + period.mul_f64(k as f64)).take_while(move |&t| t < deadline)
+}
+
+/// The planned send times, each handed over when it comes. tokio's timer
+/// wheel has a 1 ms tick, so `sleep_until` wakes up to a millisecond after
+/// the planned time, and an open loop measures from the planned time: at
+/// 950 req/s that lag was part of every latency the generator reported
+/// (about 0.5 ms at the median). A thread of its own sleeps with the OS's
+/// timer instead (tens of microseconds late); what lag remains is reported
+/// (`send_lag_ms`).
+fn pace(plan: &Plan, start: Instant, period: Duration) -> mpsc::Receiver<Instant> {
+    let (tx, rx) = mpsc::channel(1024);
+    let times = planned(plan, start, period);
+    std::thread::Builder::new()
+        .name("loadtest-pacer".into())
+        .spawn(move || {
+            for t in times {
+                let now = Instant::now();
+                if t > now {
+                    std::thread::sleep(t - now);
+                }
+                if tx.blocking_send(t).is_err() {
+                    return; // the loop stopped
+                }
+            }
+        })
+        .expect("spawning the pacing thread");
+    rx
 }
 
 async fn open_unary(
@@ -133,8 +164,12 @@ async fn open_unary(
     start: Instant,
     period: Duration,
 ) {
-    for (k, t) in planned(plan, start, period).enumerate() {
-        tokio::time::sleep_until(t.into()).await;
+    let mut ticks = pace(plan, start, period);
+    let mut k = 0usize;
+    while let Some(t) = ticks.recv().await {
+        shared.sent_late(t.elapsed());
+        k += 1;
+        let k = k - 1;
         while set.try_join_next().is_some() {}
         if shared.in_flight.load(Ordering::Relaxed) >= plan.max_in_flight {
             shared.skip();
@@ -168,8 +203,12 @@ async fn open_streams(
         let client = clients[w % clients.len()].clone();
         set.spawn(open_stream_worker(client, frames.clone(), rx, shared.clone(), depth));
     }
-    for (k, t) in planned(plan, start, period).enumerate() {
-        tokio::time::sleep_until(t.into()).await;
+    let mut ticks = pace(plan, start, period);
+    let mut k = 0usize;
+    while let Some(t) = ticks.recv().await {
+        shared.sent_late(t.elapsed());
+        k += 1;
+        let k = k - 1;
         if shared.in_flight.load(Ordering::Relaxed) >= plan.max_in_flight {
             shared.skip();
             continue;
@@ -250,5 +289,31 @@ async fn open_stream_worker(
                 live = None;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+    use crate::args::Args;
+
+    #[tokio::test]
+    async fn the_pacer_hands_over_every_planned_time_in_order_and_not_early() {
+        let args = ["floorloc-loadtest", "--rate", "2000", "--requests", "40"];
+        let plan = Args::try_parse_from(args).unwrap().plan().unwrap();
+        let start = Instant::now();
+        let period = Duration::from_micros(500);
+        let mut ticks = pace(&plan, start, period);
+        let mut got = Vec::new();
+        while let Some(t) = ticks.recv().await {
+            // handed over no earlier than planned
+            assert!(Instant::now() >= t);
+            got.push(t);
+        }
+        let want: Vec<Instant> = planned(&plan, start, period).collect();
+        assert_eq!(want.len(), 40);
+        assert_eq!(got, want);
     }
 }

@@ -69,6 +69,10 @@ pub struct Report {
     pub latency_ms: Option<Latency>,
     /// Latency of failed requests (how fast a refusal comes back).
     pub error_latency_ms: Option<Latency>,
+    /// Open loop: how late after its planned time the generator sent each
+    /// request (part of every latency above, as latencies count from the
+    /// planned time).
+    pub send_lag_ms: Option<Latency>,
     pub histogram: Vec<Bucket>,
     pub status_codes: BTreeMap<&'static str, u64>,
     /// The first message seen for each failing code.
@@ -99,6 +103,7 @@ impl Report {
             ok_rate: ok.len() as f64 / secs,
             latency_ms: Latency::of(&ok),
             error_latency_ms: Latency::of(&err),
+            send_lag_ms: Latency::of(&rec.sorted_send_lag()),
             histogram: histogram(&ok, 10),
             status_codes: rec.codes().clone(),
             error_messages: rec.first_messages().clone(),
@@ -158,6 +163,13 @@ impl Report {
         }
         if let Some(l) = &self.error_latency_ms {
             writeln!(s, "\nLatency of failed requests: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms", l.p50, l.p99, l.max)?;
+        }
+        if let Some(l) = &self.send_lag_ms {
+            writeln!(
+                s,
+                "Sent after the planned time (in every latency): p50 {:.3} ms, p99 {:.3} ms, max {:.2} ms",
+                l.p50, l.p99, l.max
+            )?;
         }
         writeln!(s, "\nStatus code distribution:")?;
         for (code, n) in &self.status_codes {

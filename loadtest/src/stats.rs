@@ -65,9 +65,22 @@ pub struct Recorder {
     // Client latency minus the server's total: transport, (de)serialisation.
     outside_sum_ms: f64,
     pub client_skipped: u64,
+    /// Open loop: how long after its planned time each request was sent.
+    send_lag_us: Vec<u64>,
 }
 
 impl Recorder {
+    pub fn send_lag(&mut self, lag: Duration) {
+        self.send_lag_us.push(u64::try_from(lag.as_micros()).unwrap_or(u64::MAX));
+    }
+
+    /// Send lags of the open loop, sorted, in microseconds (empty when closed).
+    pub fn sorted_send_lag(&self) -> Vec<u64> {
+        let mut v = self.send_lag_us.clone();
+        v.sort_unstable();
+        v
+    }
+
     pub fn record(&mut self, o: Outcome) {
         let us = u64::try_from(o.latency.as_micros()).unwrap_or(u64::MAX);
         *self.codes.entry(o.code).or_default() += 1;

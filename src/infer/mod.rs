@@ -34,8 +34,8 @@ pub struct PoolConfig {
     pub queue_capacity: usize,
     /// Most frames one worker runs through a stage together (1 = no batching).
     pub max_batch: usize,
-    /// Nice steps added to each inference thread (Linux; 0 = unchanged).
-    pub worker_niceness: i32,
+    /// What each inference thread runs at (Linux).
+    pub worker_priority: WorkerPriority,
     /// After a request finds every place taken, how long only frames that a
     /// worker can start at once are admitted (zero: never).
     pub shed_hold: Duration,
@@ -162,7 +162,7 @@ impl Pool {
     pub fn start(engine: SharedEngine, config: PoolConfig, metrics: Arc<Metrics>) -> Self {
         let workers = config.workers.max(1);
         let capacity = workers + config.queue_capacity;
-        let niceness = config.worker_niceness;
+        let priority = config.worker_priority;
         let (tx, rx) = crossbeam_channel::bounded(capacity);
         let handles = (0..workers)
             .map(|i| {
@@ -175,7 +175,7 @@ impl Pool {
                 std::thread::Builder::new()
                     .name(format!("floorloc-infer-{i}"))
                     .spawn(move || {
-                        lower_priority(niceness);
+                        lower_priority(priority);
                         ctx.run()
                     })
                     .expect("spawning an inference thread at start-up")
@@ -267,34 +267,51 @@ impl Drop for Pool {
     }
 }
 
-/// Lowers the calling thread's scheduling priority by `niceness` steps
-/// (Linux keeps a nice value per thread, and threads it starts inherit it).
-/// Inference threads can keep every core busy; the async runtime's threads,
-/// which answer refusals, health checks and metrics scrapes, must not queue
-/// behind them for a time slice: at 10x overload with all cores computing, a
-/// refusal's p99 was 6.2-6.8 ms at equal priority, 5.8 ms at +5
-/// (docs/performance.md).
-pub(crate) fn lower_priority(niceness: i32) {
+/// The scheduling an inference thread asks for (Linux keeps it per thread,
+/// and the threads it starts inherit it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WorkerPriority {
+    /// SCHED_IDLE: runs only when no other thread of its cgroup wants the CPU.
+    Idle,
+    /// The normal policy, this many nice steps lower (0 = unchanged).
+    Nice(i32),
+}
+
+/// Lowers the calling thread's scheduling priority. Inference threads can
+/// keep every core busy; the async runtime's threads, which answer
+/// refusals, health checks and metrics scrapes, must not queue behind them
+/// for a time slice. At 10x overload a refusal's p99 was 6.2-6.8 ms at
+/// equal priority, 5.7-5.8 ms at nice +5 and 3.2-3.7 ms under SCHED_IDLE
+/// (docs/performance.md). Lowering needs no privilege.
+pub(crate) fn lower_priority(priority: WorkerPriority) {
     #[cfg(target_os = "linux")]
-    if niceness != 0 {
-        // SAFETY: plain syscalls on the calling thread, no memory handed over;
-        // errno is cleared first because -1 is a valid priority.
-        let rc = unsafe {
-            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-            *libc::__errno_location() = 0;
-            let current = libc::getpriority(libc::PRIO_PROCESS, tid);
-            if current == -1 && *libc::__errno_location() != 0 {
-                -1
-            } else {
-                libc::setpriority(libc::PRIO_PROCESS, tid, (current + niceness).min(19))
-            }
+    {
+        let rc = match priority {
+            WorkerPriority::Nice(0) => 0,
+            // SAFETY: plain syscalls on the calling thread (pid 0), no memory
+            // kept; errno is cleared first because -1 is a valid priority.
+            WorkerPriority::Nice(niceness) => unsafe {
+                let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+                *libc::__errno_location() = 0;
+                let current = libc::getpriority(libc::PRIO_PROCESS, tid);
+                if current == -1 && *libc::__errno_location() != 0 {
+                    -1
+                } else {
+                    libc::setpriority(libc::PRIO_PROCESS, tid, (current + niceness).min(19))
+                }
+            },
+            // SAFETY: the parameter lives across the call; pid 0 is the calling thread.
+            WorkerPriority::Idle => unsafe {
+                let param = libc::sched_param { sched_priority: 0 };
+                libc::sched_setscheduler(0, libc::SCHED_IDLE, &param)
+            },
         };
         if rc != 0 {
-            tracing::warn!(niceness, error = %std::io::Error::last_os_error(), "could not lower the inference thread's priority");
+            tracing::warn!(?priority, error = %std::io::Error::last_os_error(), "could not lower the inference thread's priority");
         }
     }
     #[cfg(not(target_os = "linux"))]
-    let _ = niceness;
+    let _ = priority;
 }
 
 #[cfg(test)]
@@ -334,7 +351,7 @@ mod frame_input_tests {
 
 #[cfg(all(test, target_os = "linux"))]
 mod tests {
-    use super::lower_priority;
+    use super::{lower_priority, WorkerPriority};
 
     fn own_niceness() -> i32 {
         // SAFETY: plain syscalls on the calling thread.
@@ -348,14 +365,34 @@ mod tests {
     fn lowers_only_the_calling_thread_and_by_steps() {
         let base = own_niceness();
         let lowered = std::thread::spawn(move || {
-            lower_priority(3);
+            lower_priority(WorkerPriority::Nice(3));
             let once = own_niceness();
-            lower_priority(2);
+            lower_priority(WorkerPriority::Nice(2));
             (once, own_niceness())
         })
         .join()
         .unwrap();
         assert_eq!(lowered, ((base + 3).min(19), (base + 5).min(19)));
         assert_eq!(own_niceness(), base, "the test thread kept its priority");
+    }
+
+    fn own_policy() -> libc::c_int {
+        // SAFETY: a plain syscall on the calling thread.
+        unsafe { libc::sched_getscheduler(0) }
+    }
+
+    #[test]
+    fn idle_policy_applies_to_the_calling_thread_and_what_it_starts() {
+        let base = own_policy();
+        let (own, child) = std::thread::spawn(|| {
+            lower_priority(WorkerPriority::Idle);
+            let child = std::thread::spawn(own_policy).join().unwrap();
+            (own_policy(), child)
+        })
+        .join()
+        .unwrap();
+        assert_eq!((own, child), (libc::SCHED_IDLE, libc::SCHED_IDLE));
+        assert_eq!(own_policy(), base, "the test thread kept its policy");
+        assert_ne!(base, libc::SCHED_IDLE);
     }
 }

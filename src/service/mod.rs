@@ -121,7 +121,7 @@ impl App {
                 workers: config.workers(),
                 queue_capacity: config.queue_capacity,
                 max_batch: config.max_batch,
-                worker_niceness: config.worker_niceness,
+                worker_priority: config.worker_priority(),
                 shed_hold: std::time::Duration::from_millis(config.shed_ms),
             },
             metrics.clone(),
