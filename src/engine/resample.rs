@@ -106,8 +106,12 @@ pub fn resize_normalise_into(
             }
             let at = y * side + x;
             for c in 0..3 {
-                // 8-bit like the trainer's resized image (round half up, clamp)
-                let q = (v[c] + 0.5).floor().clamp(0.0, 255.0);
+                // 8-bit like the trainer's resized image (round half up,
+                // clamp): the float-to-u8 cast truncates and saturates, which
+                // is floor-and-clamp here (v + 0.5 >= 0 but for clamping), in
+                // a few instructions where `floor` is a libm call on baseline
+                // x86-64 (1.2 % of an inference thread's time under load)
+                let q = f32::from((v[c] + 0.5) as u8);
                 dst[c * plane + at] = q * mul[c] + add[c];
             }
         }
