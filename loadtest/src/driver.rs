@@ -135,24 +135,52 @@ fn planned(plan: &Plan, start: Instant, period: Duration) -> impl Iterator<Item 
 /// (about 0.5 ms at the median). A thread of its own sleeps with the OS's
 /// timer instead (tens of microseconds late); what lag remains is reported
 /// (`send_lag_ms`).
-fn pace(plan: &Plan, start: Instant, period: Duration) -> mpsc::Receiver<Instant> {
+fn pace(plan: &Plan, start: Instant, period: Duration) -> mpsc::Receiver<(usize, Instant)> {
     let (tx, rx) = mpsc::channel(1024);
     let times = planned(plan, start, period);
     std::thread::Builder::new()
         .name("loadtest-pacer".into())
         .spawn(move || {
-            for t in times {
+            for (k, t) in times.enumerate() {
                 let now = Instant::now();
                 if t > now {
                     std::thread::sleep(t - now);
                 }
-                if tx.blocking_send(t).is_err() {
+                if tx.blocking_send((k, t)).is_err() {
                     return; // the loop stopped
                 }
             }
         })
         .expect("spawning the pacing thread");
     rx
+}
+
+/// The open loop's sends as they come due: each one's lag is recorded, and
+/// one past `--max-in-flight` is counted as skipped instead of returned.
+/// A returned send is counted in flight.
+struct Sends {
+    ticks: mpsc::Receiver<(usize, Instant)>,
+    shared: Arc<Shared>,
+    cap: usize,
+}
+
+impl Sends {
+    fn start(plan: &Plan, start: Instant, period: Duration, shared: &Arc<Shared>) -> Self {
+        Sends { ticks: pace(plan, start, period), shared: shared.clone(), cap: plan.max_in_flight }
+    }
+
+    async fn next(&mut self) -> Option<(usize, Instant)> {
+        loop {
+            let (k, t) = self.ticks.recv().await?;
+            self.shared.sent_late(t.elapsed());
+            if self.shared.in_flight.load(Ordering::Relaxed) >= self.cap {
+                self.shared.skip();
+                continue;
+            }
+            self.shared.in_flight.fetch_add(1, Ordering::Relaxed);
+            return Some((k, t));
+        }
+    }
 }
 
 async fn open_unary(
@@ -164,18 +192,9 @@ async fn open_unary(
     start: Instant,
     period: Duration,
 ) {
-    let mut ticks = pace(plan, start, period);
-    let mut k = 0usize;
-    while let Some(t) = ticks.recv().await {
-        shared.sent_late(t.elapsed());
-        k += 1;
-        let k = k - 1;
+    let mut sends = Sends::start(plan, start, period, shared);
+    while let Some((k, t)) = sends.next().await {
         while set.try_join_next().is_some() {}
-        if shared.in_flight.load(Ordering::Relaxed) >= plan.max_in_flight {
-            shared.skip();
-            continue;
-        }
-        shared.in_flight.fetch_add(1, Ordering::Relaxed);
         let mut client = clients[k % clients.len()].clone();
         let image = frames[k % frames.len()].clone();
         let shared = shared.clone();
@@ -203,17 +222,8 @@ async fn open_streams(
         let client = clients[w % clients.len()].clone();
         set.spawn(open_stream_worker(client, frames.clone(), rx, shared.clone(), depth));
     }
-    let mut ticks = pace(plan, start, period);
-    let mut k = 0usize;
-    while let Some(t) = ticks.recv().await {
-        shared.sent_late(t.elapsed());
-        k += 1;
-        let k = k - 1;
-        if shared.in_flight.load(Ordering::Relaxed) >= plan.max_in_flight {
-            shared.skip();
-            continue;
-        }
-        shared.in_flight.fetch_add(1, Ordering::Relaxed);
+    let mut sends = Sends::start(plan, start, period, shared);
+    while let Some((k, t)) = sends.next().await {
         if senders[k % senders.len()].try_send(t).is_err() {
             shared.in_flight.fetch_sub(1, Ordering::Relaxed);
             shared.skip();
@@ -307,13 +317,31 @@ mod tests {
         let period = Duration::from_micros(500);
         let mut ticks = pace(&plan, start, period);
         let mut got = Vec::new();
-        while let Some(t) = ticks.recv().await {
-            // handed over no earlier than planned
+        while let Some((k, t)) = ticks.recv().await {
+            // handed over in order and no earlier than planned
+            assert_eq!(k, got.len());
             assert!(Instant::now() >= t);
             got.push(t);
         }
         let want: Vec<Instant> = planned(&plan, start, period).collect();
         assert_eq!(want.len(), 40);
         assert_eq!(got, want);
+    }
+
+    #[tokio::test]
+    async fn sends_past_the_in_flight_cap_are_skipped_and_every_lag_is_recorded() {
+        let args = ["floorloc-loadtest", "--rate", "2000", "--requests", "10", "--max-in-flight", "3"];
+        let plan = Args::try_parse_from(args).unwrap().plan().unwrap();
+        let shared = Arc::new(Shared::default());
+        let mut sends = Sends::start(&plan, Instant::now(), Duration::from_micros(500), &shared);
+        let mut got = Vec::new();
+        while let Some((k, _)) = sends.next().await {
+            got.push(k); // nothing answers, so the first three stay in flight
+        }
+        assert_eq!(got, vec![0, 1, 2]);
+        assert_eq!(shared.in_flight.load(Ordering::Relaxed), 3);
+        let rec = shared.rec.lock().unwrap();
+        assert_eq!(rec.client_skipped, 7);
+        assert_eq!(rec.sorted_send_lag().len(), 10);
     }
 }
