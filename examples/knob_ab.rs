@@ -17,12 +17,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::knobs::KnobScope;
 
 mod common;
-use common::noise;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
+use common::{load_typed, median, noise, parse_shapes};
 
 fn main() -> TractResult<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -46,18 +41,8 @@ fn main() -> TractResult<()> {
     let (file, shapes) = positional
         .split_first()
         .ok_or_else(|| TractError::msg("usage: FILE.onnx SHAPE [SHAPE ...] --knob NAME=VALUE"))?;
-    let shapes: Vec<Vec<usize>> = shapes
-        .iter()
-        .map(|s| s.split('x').map(|d| d.parse::<usize>()).collect::<Result<Vec<_>, _>>())
-        .collect::<Result<_, _>>()?;
-    let typed = || -> TractResult<TypedModel> {
-        let mut model =
-            tract_onnx::onnx().with_ignore_value_info(true).with_ignore_output_shapes(true).model_for_path(file)?;
-        for (slot, shape) in shapes.iter().enumerate() {
-            model.set_input_fact(slot, f32::fact(shape).into())?;
-        }
-        model.into_typed()
-    };
+    let shapes = parse_shapes(shapes)?;
+    let typed = || load_typed(file, &shapes);
     let base = typed()?.into_optimized()?.into_runnable()?;
     let scope = KnobScope::new(knobs.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
     let tuned = scope.enter(|| -> TractResult<_> { typed()?.into_optimized()?.into_runnable() })?;

@@ -24,12 +24,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::plan::{eval, SimpleState};
 
 mod common;
-use common::noise;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
+use common::{load_typed, median, noise, parse_shapes};
 
 fn main() -> TractResult<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -48,21 +43,13 @@ fn main() -> TractResult<()> {
     }
     let (file, shapes) =
         positional.split_first().ok_or_else(|| TractError::msg("usage: FILE.onnx SHAPE [SHAPE ...]"))?;
-    let shapes: Vec<Vec<usize>> = shapes
-        .iter()
-        .map(|s| s.split('x').map(|d| d.parse::<usize>()).collect::<Result<Vec<_>, _>>())
-        .collect::<Result<_, _>>()?;
-    let mut model =
-        tract_onnx::onnx().with_ignore_value_info(true).with_ignore_output_shapes(true).model_for_path(file)?;
-    for (slot, shape) in shapes.iter().enumerate() {
-        model.set_input_fact(slot, f32::fact(shape).into())?;
-    }
+    let shapes = parse_shapes(shapes)?;
     let values: Vec<Tensor> = shapes
         .iter()
         .enumerate()
         .map(|(i, s)| Tensor::from_shape(s, &noise(s.iter().product(), 7 + i as u64)))
         .collect::<TractResult<_>>()?;
-    let mut typed = model.into_typed()?;
+    let mut typed = load_typed(file, &shapes)?;
     if let Some(ci) = baked {
         // the input becomes a constant of the graph, so tract folds what
         // depends on it alone and packs it once, at optimisation
