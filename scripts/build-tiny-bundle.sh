@@ -9,7 +9,10 @@
 # FLOORS / WALKS size the training pool (the shipped bundle: 800 x 4).
 # Then the sequence aggregator is trained again, alone, against the frozen
 # stages (retrain_aggregator: AGG_STEPS on an AGG_FLOORS x AGG_WALKS pool);
-# see trainer/README.md, "The pooled aggregator".
+# see trainer/README.md, "The pooled aggregator". Last, the whole model
+# trains on from that bundle's weights on the same larger pool (MORE_STEPS;
+# 46.6 minutes in float32 on the Skylake-SP host) and is exported as the
+# shipped version; trainer/README.md, "More floors".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
@@ -22,6 +25,8 @@ THREADS="${THREADS:-2}"
 FLOORS="${FLOORS:-800}"
 WALKS="${WALKS:-4}"
 RUN="${RUN:-runs/tiny}"
+MORE_RUN="${MORE_RUN:-runs/tiny-more}"
+MORE_STEPS="${MORE_STEPS:-2600}"
 AGG_STEPS="${AGG_STEPS:-2000}"
 AGG_FLOORS="${AGG_FLOORS:-3200}"
 AGG_WALKS="${AGG_WALKS:-2}"
@@ -34,5 +39,13 @@ $PY -m floorloc_trainer.export --config tiny --checkpoint "$RUN/last.pt" --evalu
 # 0.6.0's sequence aggregator (the pooled one) trained against the stages just
 # exported, which stay frozen; re-evaluates both modes and rewrites the bundle
 $PY -m floorloc_trainer.retrain_aggregator --bundle ../models/sloft-tiny --out ../models/sloft-tiny \
-  --version "${VERSION:-0.6.0}" --steps "$AGG_STEPS" --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --seed 0 --threads "$THREADS"
+  --version 0.6.0 --steps "$AGG_STEPS" --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --seed 0 --threads "$THREADS"
+# 0.7.0: every stage trained on from 0.6.0's weights, on four times the floors
+$PY -m floorloc_trainer.train --config tiny-pooled --init-bundle ../models/sloft-tiny --out "$MORE_RUN" \
+  --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --steps "$MORE_STEPS" --warmup 100 --lr 1e-3 --val-every 250 --ckpt-every 100 \
+  --seed 0 --threads "$THREADS" --precision "$PRECISION"
+$PY -m floorloc_trainer.evaluate --config tiny-pooled --checkpoint "$MORE_RUN/last.pt" --out "$MORE_RUN/eval.json"
+rm -rf ../models/sloft-tiny
+$PY -m floorloc_trainer.export --config tiny-pooled --checkpoint "$MORE_RUN/last.pt" --evaluation "$MORE_RUN/eval.json" \
+  --fixtures --keep-weights --version "${VERSION:-0.7.0}" --out ../models/sloft-tiny
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo

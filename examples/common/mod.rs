@@ -2,6 +2,7 @@
 
 /// Uniform values in [-1, 1) from a fixed xorshift, so every run times the
 /// same numbers.
+#[allow(dead_code)]
 pub fn noise(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed | 1;
     (0..n)

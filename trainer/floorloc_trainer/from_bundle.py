@@ -33,7 +33,7 @@ import torch
 from onnx import numpy_helper
 
 from . import config as configs
-from .model import Fusion, SelfBlock
+from .model import SLoFT, Fusion, SelfBlock, make_aggregator
 
 
 def _matmul_weights(graph) -> dict[str, np.ndarray]:
@@ -75,7 +75,7 @@ def load_state(module: torch.nn.Module, path: Path) -> list[str]:
         if folded in named:
             eps = module.get_submodule(bn).eps
             folded_bias = named[folded]
-            new[k] = {"weight": torch.ones_like(v), "bias": torch.from_numpy(folded_bias).to(v.dtype),
+            new[k] = {"weight": torch.ones_like(v), "bias": torch.from_numpy(np.array(folded_bias)).to(v.dtype),
                       "running_mean": torch.zeros_like(v), "running_var": torch.full_like(v, 1.0 - eps),
                       "num_batches_tracked": v}[field]
             continue
@@ -136,3 +136,49 @@ def fusion_from_onnx(bundle: Path, cfg=None, check: bool = True) -> Fusion:
         if worst > 1e-3:
             raise ValueError(f"the rebuilt fusion differs from fusion.onnx by {worst}")
     return fusion
+
+
+def freeze_batchnorms(module: torch.nn.Module) -> torch.nn.Module:
+    """Every BatchNorm of module in eval mode: a stage rebuilt from its ONNX
+    file holds folded BatchNorms (identity statistics, the folded shift), which
+    must stay the affine maps they are while the rest trains."""
+    for m in module.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.eval()
+    return module
+
+
+def model_from_bundle(bundle: Path) -> SLoFT:
+    """A bundle's four stages back as one `model.SLoFT` (eval mode) with the
+    bundle's configuration: the encoders and the fusion from their ONNX
+    files (each checked against onnxruntime), the sequence aggregator from
+    the bundle's kept weights (`aggregator.pt`, or the full `weights.pt`).
+    Its BatchNorms are folded: train it with them frozen (`freeze_batchnorms`)."""
+    import onnxruntime as ort
+
+    cfg, manifest = bundle_config(bundle)
+    model = SLoFT(cfg)
+    model.fusion = fusion_from_onnx(bundle, cfg)
+    g = torch.Generator().manual_seed(0)
+    for name, module, size in (("floorplan_encoder", model.floorplan_encoder, cfg.floorplan.size),
+                               ("image_encoder", model.image_encoder, cfg.image.size)):
+        missing = load_state(module, bundle / f"{name}.onnx")
+        if missing:
+            raise ValueError(f"{name}.onnx holds no value for {missing}")
+        module.eval()
+        x = torch.randn(1, 3, size, size, generator=g)
+        sess = ort.InferenceSession(str(bundle / f"{name}.onnx"), providers=["CPUExecutionProvider"])
+        ref = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
+        with torch.no_grad():
+            worst = float(np.abs(ref - module(x).numpy()).max())
+        if worst > 1e-3:
+            raise ValueError(f"the rebuilt {name} differs from {name}.onnx by {worst}")
+    if "weights" in manifest:
+        state = torch.load(bundle / manifest["weights"]["file"], map_location="cpu", weights_only=False)["model"]
+        agg = {k[len("aggregator."):]: v for k, v in state.items() if k.startswith("aggregator.")}
+    else:
+        agg = torch.load(bundle / manifest["aggregator_weights"]["file"], map_location="cpu",
+                         weights_only=False)["aggregator"]
+    model.aggregator = make_aggregator(cfg)
+    model.aggregator.load_state_dict(agg)
+    return model.eval()

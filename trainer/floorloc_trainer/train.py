@@ -148,8 +148,18 @@ def load_or_build_pool(split: str, floors: int, cfg, walks: int, cache_dir: Path
                   lambda: build_pool(split, floors, cfg, walks=walks))
 
 
+def train_mode(model: SLoFT, frozen_bn: bool = False) -> None:
+    """model.train(), its BatchNorms left in eval mode where they are folded
+    ones (--init-bundle)."""
+    model.train()
+    if frozen_bn:
+        from .from_bundle import freeze_batchnorms
+
+        freeze_batchnorms(model)
+
+
 @torch.no_grad()
-def quick_val(model: SLoFT, pool, cfg, device, seed: int = 1) -> dict:
+def quick_val(model: SLoFT, pool, cfg, device, seed: int = 1, frozen_bn: bool = False) -> dict:
     """R@1m and median error on the last frame of one walk per val floor."""
     model.eval()
     errs, yerrs = [], []
@@ -165,7 +175,7 @@ def quick_val(model: SLoFT, pool, cfg, device, seed: int = 1) -> dict:
         o = orient[0].cpu().numpy()
         dy = math.atan2(o[1], o[0]) - float(fs.yaw[0, -1])
         yerrs.append(abs(math.degrees(math.atan2(math.sin(dy), math.cos(dy)))))
-    model.train()
+    train_mode(model, frozen_bn)
     e, y = np.asarray(errs), np.asarray(yerrs)
     return {"r_1m": float((e <= 1).mean()), "r_1m_30deg": float(((e <= 1) & (y <= 30)).mean()),
             "median_xy_m": float(np.median(e)), "median_yaw_deg": float(np.median(y))}
@@ -246,6 +256,8 @@ def main(argv=None):
                          "first (floorloc_trainer.plan_rooms), 0 = none")
     ap.add_argument("--cache", default=".cache", help="folder for generated data pools ('' = none)")
     ap.add_argument("--resume", help="checkpoint to resume from")
+    ap.add_argument("--init-bundle", help="start from a bundle's weights (from_bundle.model_from_bundle; its "
+                                          "configuration replaces --config, its folded BatchNorms stay frozen)")
     ap.add_argument("--walls", help="tiny-walls: a trained wall net (floorloc_trainer.walls) instead of "
                                     "training one first (saved as <out>/walls.pt)")
     ap.add_argument("--wall-steps", type=int, default=600, help="tiny-walls: steps of the wall net's training")
@@ -262,6 +274,13 @@ def main(argv=None):
     args.precision = resolve_precision(args.precision, device)
     print(f"precision {args.precision} on {host_description()}", flush=True)
     cfg = configs.get(args.config)
+    if args.init_bundle:
+        from .from_bundle import bundle_config
+
+        cfg = bundle_config(Path(args.init_bundle))[0]
+        if cfg.to_dict() != configs.get(args.config).to_dict():
+            raise SystemExit(f"--init-bundle: the bundle's configuration is not --config {args.config}'s "
+                             f"(evaluate and export rebuild the model from that name)")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(args.cache) if args.cache else None
@@ -277,7 +296,14 @@ def main(argv=None):
     gen_s = time.time() - t0
     print(f"pools ready in {gen_s:.0f}s: {len(train_pool)} train floors, {len(val_pool)} val floors")
 
-    model = SLoFT(cfg).to(device)
+    if args.init_bundle:
+        from .from_bundle import model_from_bundle
+
+        model = model_from_bundle(Path(args.init_bundle)).to(device)
+        if args.plan_pretrain:
+            raise SystemExit("--plan-pretrain trains a new floorplan encoder; --init-bundle starts from one")
+    else:
+        model = SLoFT(cfg).to(device)
     if cfg.plan_walls:
         model.floorplan_encoder.walls.requires_grad_(False)  # trained on its own, first (prepare_walls)
     named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
@@ -304,9 +330,16 @@ def main(argv=None):
         pretrain_meta = state.get("meta", {}).get("plan_pretrain")
         print(f"resumed at step {start}")
 
+    init_meta = None
+    if args.init_bundle:
+        from .from_bundle import bundle_config
+
+        m = bundle_config(Path(args.init_bundle))[1]
+        init_meta = {"version": m["version"], "training": m.get("training")}
     log = open(out / "log.jsonl", "a")
     seq_start = int(args.steps * args.seq_from)
-    model.train()
+    frozen_bn = bool(args.init_bundle)
+    train_mode(model, frozen_bn)
     t_train = time.time()
     bar = tqdm(range(start, args.steps), initial=start, total=args.steps, unit="step", dynamic_ncols=True)
     frames_done = 0
@@ -341,7 +374,7 @@ def main(argv=None):
                "seq": sequence, **terms}
         done = step + 1
         if done % args.val_every == 0 or done == args.steps:
-            rec["val"] = quick_val(model, val_pool, cfg, device)
+            rec["val"] = quick_val(model, val_pool, cfg, device, frozen_bn=frozen_bn)
             tqdm.write(f"step {done}: val {rec['val']}")
         log.write(json.dumps(rec) + "\n")
         if done % args.ckpt_every == 0 or done == args.steps:
@@ -357,6 +390,7 @@ def main(argv=None):
                               "data": f"synthetic world v{world.WORLD_VERSION}, train split: "
                                       f"{args.floors} floors x {args.walks} walks x 7 frames",
                               "plan_pretrain": pretrain_meta,
+                              "init_bundle": init_meta,
                               "precision": args.precision, "host": host_description(),
                               "args": vars(args)}}
             tmp = out / "last.pt.tmp"

@@ -40,3 +40,26 @@ def test_rebuilt_fusion_matches_the_pytorch_fixtures():
     x = it[:1].clone().requires_grad_(True)
     fusion(x, fpt)[0].logsumexp(dim=(1, 2, 3)).sum().backward()
     assert x.grad is not None and x.grad.abs().sum() > 0
+
+
+def test_rebuilt_model_reproduces_every_stage_of_the_fixtures_and_trains_with_frozen_batchnorms():
+    from floorloc_trainer.from_bundle import freeze_batchnorms, model_from_bundle
+
+    model = model_from_bundle(BUNDLE)
+    fp, frames = fixture("floorplan_input"), fixture("image_input")
+    with torch.no_grad():
+        fpt = model.floorplan_encoder(fp)
+        it = model.image_encoder(frames)
+        heat = model.fusion(it, fpt.expand(it.shape[0], -1, -1))[0]
+        agg = model.aggregator(it[None])
+    assert (fpt - fixture("floorplan_tokens")).abs().max() < 1e-3
+    assert (it - fixture("image_tokens")).abs().max() < 1e-3
+    assert (heat - fixture("heatmap")).abs().max() < 1e-3
+    assert (agg - fixture("aggregated_tokens")).abs().max() < 1e-3
+    # in training mode with its BatchNorms frozen it computes the same function
+    freeze_batchnorms(model.train())
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert bns and not any(m.training for m in bns)
+    with torch.no_grad():
+        again = model.image_encoder(frames)
+    assert (again - it).abs().max() < 1e-5

@@ -1,5 +1,6 @@
 """Training-loop pieces: the bf16 forward pass and the plan encoder's room pre-training."""
 import numpy as np
+import pytest
 import torch
 import torch.nn as nn
 
@@ -52,3 +53,32 @@ def test_room_pretraining_teaches_the_plan_encoder_its_rooms():
                    val=(pool, rooms), every=20, precision="bf16")
     assert [s["step"] for s in log] == [20, 40]
     assert log[-1]["acc"] > before + 0.15 and log[-1]["loss"] < 1.5
+
+
+def test_training_from_a_bundle_starts_from_its_weights_and_keeps_its_folded_batchnorms(tmp_path):
+    import json
+    from pathlib import Path
+
+    from floorloc_trainer.from_bundle import model_from_bundle
+    from floorloc_trainer.train import main
+
+    bundle = Path(__file__).resolve().parents[2] / "models" / "sloft-tiny"
+    out = tmp_path / "run"
+    main(["--config", "tiny-pooled", "--init-bundle", str(bundle), "--out", str(out), "--steps", "2",
+          "--warmup", "1", "--floors", "2", "--walks", "1", "--val-floors", "2", "--batch-plans", "2",
+          "--frames-per-plan", "2", "--cache", "", "--threads", "1"])
+    state = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    assert state["step"] == 2 and state["meta"]["init_bundle"]["version"] == manifest["version"]
+    start = model_from_bundle(bundle).state_dict()
+    trained = state["model"]
+    # the folded BatchNorms' statistics stay the identity they were rebuilt as
+    stats = [k for k in start if k.endswith(("running_mean", "running_var"))]
+    assert stats and all(torch.equal(start[k], trained[k]) for k in stats)
+    # and the weights moved from the bundle's, not from a fresh initialisation
+    w = "image_encoder.stem.0.weight" if "image_encoder.stem.0.weight" in start else next(
+        k for k in start if k.startswith("image_encoder.") and k.endswith("weight"))
+    delta = (trained[w] - start[w]).abs().max()
+    assert 0 < float(delta) < 0.05 * float(start[w].abs().max())
+    with pytest.raises(SystemExit):  # the bundle is tiny-pooled: another config name cannot stand for it
+        main(["--config", "tiny", "--init-bundle", str(bundle), "--out", str(out), "--steps", "1", "--cache", ""])

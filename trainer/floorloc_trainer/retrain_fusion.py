@@ -1,0 +1,158 @@
+"""Train a bundle's fusion stage again against its frozen encoders, on
+more floors than the whole model was trained on.
+
+    python -m floorloc_trainer.retrain_fusion --bundle ../models/sloft-tiny --out runs/fusion --steps 3000
+
+The encoders' tokens of the training pool are computed once in
+onnxruntime and cached (the same cache `retrain_aggregator` reads), so a
+step costs the fusion stage alone: forward and backward of the decoder and
+the heads, no encoder. The fusion starts from the bundle's own
+(`from_bundle.fusion_from_onnx`; its BatchNorms were folded at export and
+stay fixed affine maps here) and trains with the whole model's loss
+(`losses.total_loss`: heatmap, cell and match cross-entropies, the yaw
+terms, the semantic match's room types against the pool's room maps).
+Without the plan images in the loop there is no plan augmentation: what
+the pool's 3,200 floors bring in its place is four times the floors.
+
+Writes <out>/fusion.pt (state dict and meta) and <out>/log.jsonl.
+Deterministic from --seed up to floating-point noise.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .from_bundle import bundle_config, freeze_batchnorms, fusion_from_onnx
+from .losses import total_loss
+from .retrain_aggregator import Stages, encode_pool
+from .export import sha256
+from .train import cached, load_or_build_pool, load_or_build_rooms, lr_at
+
+
+@torch.no_grad()
+def quick_val(fusion, plans, frames, pool) -> dict:
+    """R@1m and median error over every frame of each val floor's first walk."""
+    fusion.eval()
+    errs = []
+    for i, fs in enumerate(pool):
+        img = torch.from_numpy(frames[i, 0].astype(np.float32))  # [T, K, C]
+        plan = torch.from_numpy(plans[i:i + 1].astype(np.float32))
+        heat = fusion(img, plan, repeat=img.shape[0])[0][:, 0].numpy()
+        for t in range(img.shape[0]):
+            h = np.where(fs.valid, heat[t], -np.inf)
+            r, c = np.unravel_index(int(np.argmax(h)), h.shape)
+            errs.append(math.hypot(c + 0.5 - fs.xy[0, t, 0], r + 0.5 - fs.xy[0, t, 1]) / fs.scale / fs.ppm)
+    freeze_batchnorms(fusion.train())
+    e = np.asarray(errs)
+    return {"r_1m": round(float((e <= 1).mean()), 4), "median_xy_m": round(float(np.median(e)), 3),
+            "frames": len(e)}
+
+
+def main(argv=None):
+    from tqdm import tqdm
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bundle", required=True, help="the bundle whose encoders stay frozen")
+    ap.add_argument("--out", required=True, help="folder for fusion.pt and log.jsonl")
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--plans", type=int, default=4, help="floorplans per step")
+    ap.add_argument("--frames-per-plan", type=int, default=8)
+    ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--weight-decay", type=float, default=0.05)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--sigma", type=float, default=2.0)
+    ap.add_argument("--floors", type=int, default=3200)
+    ap.add_argument("--walks", type=int, default=2)
+    ap.add_argument("--val-floors", type=int, default=60)
+    ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--cache", default=".cache")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    bundle, out = Path(args.bundle), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg, _ = bundle_config(bundle)
+    fusion = fusion_from_onnx(bundle, cfg)
+    stages = Stages(bundle, cfg, None, fusion, args.threads)
+
+    t0 = time.time()
+    cache = Path(args.cache) if args.cache else None
+    pool = load_or_build_pool("train", args.floors, cfg, args.walks, cache)
+    val_pool = load_or_build_pool("val", args.val_floors, cfg, 1, cache)
+    rooms = load_or_build_rooms("train", args.floors, cfg, cache)
+    key = sha256(bundle / "floorplan_encoder.onnx")[:12] + sha256(bundle / "image_encoder.onnx")[:12]
+    plans, frames = cached(cache, f"tokens-{key}-train-{args.floors}x{args.walks}.pkl",
+                           lambda: encode_pool(stages, pool, cfg))
+    vplans, vframes = cached(cache, f"tokens-{key}-val-{args.val_floors}x1.pkl",
+                             lambda: encode_pool(stages, val_pool, cfg))
+    xy = np.stack([fs.xy for fs in pool]).astype(np.float32)  # [F, W, T, 2]
+    yaw = np.stack([fs.yaw for fs in pool]).astype(np.float32)
+    valid = np.stack([fs.valid for fs in pool])
+    for fs in pool:
+        fs.frames = None
+    r = cfg.floorplan.patch
+    # room maps hold data.OUTSIDE where there is no room; the loss reads them at token centres
+    cell_rooms = torch.from_numpy(rooms[:, r // 2::r, r // 2::r].reshape(len(pool), -1).astype(np.int64))
+    size = pool[0].plan.shape[-1]
+    print(f"data ready in {time.time() - t0:.0f}s; start {quick_val(fusion, vplans, vframes, val_pool)}", flush=True)
+
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    freeze_batchnorms(fusion.train())
+    named = [(n, p) for n, p in fusion.named_parameters()]
+    decay = [p for n, p in named if p.ndim >= 2]
+    no_decay = [p for n, p in named if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.99))
+    f_n, w_n, t_n = frames.shape[:3]
+    log = open(out / "log.jsonl", "w")
+    history = []
+    t1 = time.time()
+    bar = tqdm(range(args.steps), unit="step", dynamic_ncols=True)
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, args.steps, args.warmup, args.lr)
+        fi = rng.choice(f_n, args.plans, replace=False)
+        k = args.frames_per_plan
+        rows = np.repeat(fi, k)
+        wi = rng.integers(0, w_n, rows.size)
+        ti = rng.integers(0, t_n, rows.size)
+        img = torch.from_numpy(frames[rows, wi, ti].astype(np.float32))
+        plan = torch.from_numpy(plans[fi].astype(np.float32))
+        sel_xy = xy[rows, wi, ti]
+        ij = np.clip(sel_xy.astype(int), 0, size - 1)
+        batch = {"xy": torch.from_numpy(sel_xy), "yaw": torch.from_numpy(yaw[rows, wi, ti]),
+                 "valid": torch.from_numpy(valid[rows][:, None].astype(np.float32)),
+                 "plan_rooms": cell_rooms[fi],
+                 "frame_room": torch.from_numpy(rooms[rows, ij[:, 1], ij[:, 0]].astype(np.int64))}
+        heat, orient, kappa, extra = fusion(img, plan, per_cell=True, repeat=k)
+        loss, terms = total_loss({"heatmap": heat, "orientation": orient, "kappa": kappa, "extra": extra}, batch,
+                                 cfg.kappa_scale, cfg.kappa_offset, args.steps, args.steps, args.sigma)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(fusion.parameters(), 2.0)
+        opt.step()
+        bar.set_postfix(loss=f"{float(loss):.3f}", cell=f"{terms['cell']:.2f}", vm=f"{terms['vm']:.2f}")
+        rec = {"step": step, "loss": float(loss.detach()), **terms}
+        done = step + 1
+        if done % args.val_every == 0 or done == args.steps:
+            rec["val"] = quick_val(fusion, vplans, vframes, val_pool)
+            rec["minutes"] = round((time.time() - t1) / 60, 2)
+            history.append({"step": done, "val": rec["val"], "minutes": rec["minutes"]})
+            tqdm.write(f"step {done}: val {rec['val']} ({rec['minutes']} min)")
+            torch.save({"fusion": fusion.state_dict(), "meta": {"steps": done, "history": history,
+                                                                 "args": vars(args)}}, out / "fusion.pt")
+        log.write(json.dumps(rec) + "\n")
+    log.close()
+    print(f"trained {args.steps} steps in {(time.time() - t1) / 60:.1f} min")
+
+
+if __name__ == "__main__":
+    main()
