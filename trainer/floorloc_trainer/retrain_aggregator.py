@@ -72,6 +72,18 @@ def encode_pool(stages: Stages, pool, cfg) -> tuple[np.ndarray, np.ndarray]:
     return plans, frames
 
 
+def pool_tokens(bundle: Path, stages: Stages, cfg, pool, val_pool, args, cache: Path | None):
+    """The training and validation pools' tokens through the bundle's
+    encoders (encode_pool), cached per encoder pair and pool size:
+    (plans, frames, val plans, val frames)."""
+    key = sha256(bundle / "floorplan_encoder.onnx")[:12] + sha256(bundle / "image_encoder.onnx")[:12]
+    plans, frames = cached(cache, f"tokens-{key}-train-{args.floors}x{args.walks}.pkl",
+                           lambda: encode_pool(stages, pool, cfg))
+    vplans, vframes = cached(cache, f"tokens-{key}-val-{args.val_floors}x1.pkl",
+                             lambda: encode_pool(stages, val_pool, cfg))
+    return plans, frames, vplans, vframes
+
+
 def losses(heat, orient, kappa, xy, yaw, valid, cfg, sigma: float) -> tuple[torch.Tensor, dict]:
     target = gaussian_target(xy, heat.shape[-1], sigma)
     k = cfg.kappa_offset + cfg.kappa_scale * kappa[:, 0]
@@ -108,11 +120,7 @@ def train(args, cfg, fusion, stages):
     cache = Path(args.cache) if args.cache else None
     pool = load_or_build_pool("train", args.floors, cfg, args.walks, cache)
     val_pool = load_or_build_pool("val", args.val_floors, cfg, 1, cache)
-    key = sha256(Path(args.bundle) / "floorplan_encoder.onnx")[:12] + sha256(Path(args.bundle) / "image_encoder.onnx")[:12]
-    plans, frames = cached(cache, f"tokens-{key}-train-{args.floors}x{args.walks}.pkl",
-                           lambda: encode_pool(stages, pool, cfg))
-    vplans, vframes = cached(cache, f"tokens-{key}-val-{args.val_floors}x1.pkl",
-                             lambda: encode_pool(stages, val_pool, cfg))
+    plans, frames, vplans, vframes = pool_tokens(Path(args.bundle), stages, cfg, pool, val_pool, args, cache)
     xy = np.stack([fs.xy for fs in pool])  # [F, W, T, 2]
     yaw = np.stack([fs.yaw for fs in pool])
     valid = torch.from_numpy(np.stack([fs.valid for fs in pool]))

@@ -30,9 +30,8 @@ import torch
 
 from .from_bundle import bundle_config, freeze_batchnorms, fusion_from_onnx
 from .losses import total_loss
-from .retrain_aggregator import Stages, encode_pool
-from .export import sha256
-from .train import cached, load_or_build_pool, load_or_build_rooms, lr_at
+from .retrain_aggregator import Stages, pool_tokens
+from .train import load_or_build_pool, load_or_build_rooms, lr_at
 
 
 @torch.no_grad()
@@ -87,11 +86,7 @@ def main(argv=None):
     pool = load_or_build_pool("train", args.floors, cfg, args.walks, cache)
     val_pool = load_or_build_pool("val", args.val_floors, cfg, 1, cache)
     rooms = load_or_build_rooms("train", args.floors, cfg, cache)
-    key = sha256(bundle / "floorplan_encoder.onnx")[:12] + sha256(bundle / "image_encoder.onnx")[:12]
-    plans, frames = cached(cache, f"tokens-{key}-train-{args.floors}x{args.walks}.pkl",
-                           lambda: encode_pool(stages, pool, cfg))
-    vplans, vframes = cached(cache, f"tokens-{key}-val-{args.val_floors}x1.pkl",
-                             lambda: encode_pool(stages, val_pool, cfg))
+    plans, frames, vplans, vframes = pool_tokens(bundle, stages, cfg, pool, val_pool, args, cache)
     xy = np.stack([fs.xy for fs in pool]).astype(np.float32)  # [F, W, T, 2]
     yaw = np.stack([fs.yaw for fs in pool]).astype(np.float32)
     valid = np.stack([fs.valid for fs in pool])
