@@ -10,9 +10,10 @@
 # Then the sequence aggregator is trained again, alone, against the frozen
 # stages (retrain_aggregator: AGG_STEPS on an AGG_FLOORS x AGG_WALKS pool);
 # see trainer/README.md, "The pooled aggregator". Last, the whole model
-# trains on from that bundle's weights on the same larger pool (MORE_STEPS;
-# 46.6 minutes in float32 on the Skylake-SP host) and is exported as the
-# shipped version; trainer/README.md, "More floors".
+# trains on from that bundle's weights on the same larger pool, twice
+# (MORE_STEPS, then MORE_STEPS2 at half the learning rate; 46.6 and 32.7
+# minutes in float32 on the Skylake-SP host), and the second is exported as
+# the shipped version; trainer/README.md, "More floors".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
@@ -27,6 +28,8 @@ WALKS="${WALKS:-4}"
 RUN="${RUN:-runs/tiny}"
 MORE_RUN="${MORE_RUN:-runs/tiny-more}"
 MORE_STEPS="${MORE_STEPS:-2600}"
+MORE_RUN2="${MORE_RUN2:-runs/tiny-more2}"
+MORE_STEPS2="${MORE_STEPS2:-2200}"
 AGG_STEPS="${AGG_STEPS:-2000}"
 AGG_FLOORS="${AGG_FLOORS:-3200}"
 AGG_WALKS="${AGG_WALKS:-2}"
@@ -47,5 +50,13 @@ $PY -m floorloc_trainer.train --config tiny-pooled --init-bundle ../models/sloft
 $PY -m floorloc_trainer.evaluate --config tiny-pooled --checkpoint "$MORE_RUN/last.pt" --out "$MORE_RUN/eval.json"
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny-pooled --checkpoint "$MORE_RUN/last.pt" --evaluation "$MORE_RUN/eval.json" \
-  --fixtures --keep-weights --version "${VERSION:-0.7.0}" --out ../models/sloft-tiny
+  --fixtures --keep-weights --version 0.7.0 --out ../models/sloft-tiny
+# 0.8.0: a second round from 0.7.0's weights at half the learning rate
+$PY -m floorloc_trainer.train --config tiny-pooled --init-bundle ../models/sloft-tiny --out "$MORE_RUN2" \
+  --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --steps "$MORE_STEPS2" --warmup 100 --lr 5e-4 --val-every 250 --ckpt-every 100 \
+  --seed 1 --threads "$THREADS" --precision "$PRECISION"
+$PY -m floorloc_trainer.evaluate --config tiny-pooled --checkpoint "$MORE_RUN2/last.pt" --out "$MORE_RUN2/eval.json"
+rm -rf ../models/sloft-tiny
+$PY -m floorloc_trainer.export --config tiny-pooled --checkpoint "$MORE_RUN2/last.pt" --evaluation "$MORE_RUN2/eval.json" \
+  --fixtures --keep-weights --version "${VERSION:-0.8.0}" --out ../models/sloft-tiny
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo
