@@ -274,10 +274,12 @@ def main(argv=None):
     args.precision = resolve_precision(args.precision, device)
     print(f"precision {args.precision} on {host_description()}", flush=True)
     cfg = configs.get(args.config)
+    init_meta = None
     if args.init_bundle:
         from .from_bundle import bundle_config
 
-        cfg = bundle_config(Path(args.init_bundle))[0]
+        cfg, init_manifest = bundle_config(Path(args.init_bundle))
+        init_meta = {"version": init_manifest["version"], "training": init_manifest.get("training")}
         if cfg.to_dict() != configs.get(args.config).to_dict():
             raise SystemExit(f"--init-bundle: the bundle's configuration is not --config {args.config}'s "
                              f"(evaluate and export rebuild the model from that name)")
@@ -330,12 +332,6 @@ def main(argv=None):
         pretrain_meta = state.get("meta", {}).get("plan_pretrain")
         print(f"resumed at step {start}")
 
-    init_meta = None
-    if args.init_bundle:
-        from .from_bundle import bundle_config
-
-        m = bundle_config(Path(args.init_bundle))[1]
-        init_meta = {"version": m["version"], "training": m.get("training")}
     log = open(out / "log.jsonl", "a")
     seq_start = int(args.steps * args.seq_from)
     frozen_bn = bool(args.init_bundle)
