@@ -43,20 +43,19 @@ $PY -m floorloc_trainer.export --config tiny --checkpoint "$RUN/last.pt" --evalu
 # exported, which stay frozen; re-evaluates both modes and rewrites the bundle
 $PY -m floorloc_trainer.retrain_aggregator --bundle ../models/sloft-tiny --out ../models/sloft-tiny \
   --version 0.6.0 --steps "$AGG_STEPS" --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --seed 0 --threads "$THREADS"
-# 0.7.0: every stage trained on from 0.6.0's weights, on four times the floors
-$PY -m floorloc_trainer.train --config tiny-pooled --init-bundle ../models/sloft-tiny --out "$MORE_RUN" \
-  --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --steps "$MORE_STEPS" --warmup 100 --lr 1e-3 --val-every 250 --ckpt-every 100 \
-  --seed 0 --threads "$THREADS" --precision "$PRECISION"
-$PY -m floorloc_trainer.evaluate --config tiny-pooled --checkpoint "$MORE_RUN/last.pt" --out "$MORE_RUN/eval.json"
-rm -rf ../models/sloft-tiny
-$PY -m floorloc_trainer.export --config tiny-pooled --checkpoint "$MORE_RUN/last.pt" --evaluation "$MORE_RUN/eval.json" \
-  --fixtures --keep-weights --version 0.7.0 --out ../models/sloft-tiny
+# Trains the shipped bundle's model on, from its weights, on the larger pool,
+# and exports the result in its place: more_floors RUN STEPS LR SEED VERSION
+more_floors() {
+  $PY -m floorloc_trainer.train --config tiny-pooled --init-bundle ../models/sloft-tiny --out "$1" \
+    --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --steps "$2" --warmup 100 --lr "$3" --val-every 250 --ckpt-every 100 \
+    --seed "$4" --threads "$THREADS" --precision "$PRECISION"
+  $PY -m floorloc_trainer.evaluate --config tiny-pooled --checkpoint "$1/last.pt" --out "$1/eval.json"
+  rm -rf ../models/sloft-tiny
+  $PY -m floorloc_trainer.export --config tiny-pooled --checkpoint "$1/last.pt" --evaluation "$1/eval.json" \
+    --fixtures --keep-weights --version "$5" --out ../models/sloft-tiny
+}
+# 0.7.0: every stage trained on from 0.6.0's weights, on four times the floors;
 # 0.8.0: a second round from 0.7.0's weights at half the learning rate
-$PY -m floorloc_trainer.train --config tiny-pooled --init-bundle ../models/sloft-tiny --out "$MORE_RUN2" \
-  --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --steps "$MORE_STEPS2" --warmup 100 --lr 5e-4 --val-every 250 --ckpt-every 100 \
-  --seed 1 --threads "$THREADS" --precision "$PRECISION"
-$PY -m floorloc_trainer.evaluate --config tiny-pooled --checkpoint "$MORE_RUN2/last.pt" --out "$MORE_RUN2/eval.json"
-rm -rf ../models/sloft-tiny
-$PY -m floorloc_trainer.export --config tiny-pooled --checkpoint "$MORE_RUN2/last.pt" --evaluation "$MORE_RUN2/eval.json" \
-  --fixtures --keep-weights --version "${VERSION:-0.8.0}" --out ../models/sloft-tiny
+more_floors "$MORE_RUN" "$MORE_STEPS" 1e-3 0 0.7.0
+more_floors "$MORE_RUN2" "$MORE_STEPS2" 5e-4 1 "${VERSION:-0.8.0}"
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo
