@@ -126,16 +126,23 @@ def fusion_from_onnx(bundle: Path, cfg=None, check: bool = True) -> Fusion:
         g = torch.Generator().manual_seed(0)
         img = torch.randn(2, cfg.image.tokens, cfg.dim, generator=g)
         plan = torch.randn(2, cfg.floorplan.tokens, cfg.dim, generator=g)
-        import onnxruntime as ort
-
-        sess = ort.InferenceSession(str(bundle / "fusion.onnx"), providers=["CPUExecutionProvider"])
-        ref = sess.run(None, {"image_tokens": img.numpy(), "floorplan_tokens": plan.numpy()})
-        with torch.no_grad():
-            got = fusion(img, plan)
-        worst = max(float(np.abs(r - t.numpy()).max()) for r, t in zip(ref, got))
-        if worst > 1e-3:
-            raise ValueError(f"the rebuilt fusion differs from fusion.onnx by {worst}")
+        check_against_onnx(fusion, bundle / "fusion.onnx", img, plan)
     return fusion
+
+
+def check_against_onnx(module: torch.nn.Module, path: Path, *inputs: torch.Tensor) -> None:
+    """Raises unless the rebuilt module answers what its ONNX file answers in
+    onnxruntime on these inputs (every output, to 1e-3)."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    ref = sess.run(None, {i.name: x.numpy() for i, x in zip(sess.get_inputs(), inputs)})
+    with torch.no_grad():
+        got = module(*inputs)
+    got = got if isinstance(got, tuple) else (got,)
+    worst = max(float(np.abs(r - t.numpy()).max()) for r, t in zip(ref, got))
+    if worst > 1e-3:
+        raise ValueError(f"the rebuilt stage differs from {path.name} by {worst}")
 
 
 def freeze_batchnorms(module: torch.nn.Module) -> torch.nn.Module:
@@ -154,8 +161,6 @@ def model_from_bundle(bundle: Path) -> SLoFT:
     files (each checked against onnxruntime), the sequence aggregator from
     the bundle's kept weights (`aggregator.pt`, or the full `weights.pt`).
     Its BatchNorms are folded: train it with them frozen (`freeze_batchnorms`)."""
-    import onnxruntime as ort
-
     cfg, manifest = bundle_config(bundle)
     model = SLoFT(cfg)
     model.fusion = fusion_from_onnx(bundle, cfg)
@@ -165,14 +170,7 @@ def model_from_bundle(bundle: Path) -> SLoFT:
         missing = load_state(module, bundle / f"{name}.onnx")
         if missing:
             raise ValueError(f"{name}.onnx holds no value for {missing}")
-        module.eval()
-        x = torch.randn(1, 3, size, size, generator=g)
-        sess = ort.InferenceSession(str(bundle / f"{name}.onnx"), providers=["CPUExecutionProvider"])
-        ref = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
-        with torch.no_grad():
-            worst = float(np.abs(ref - module(x).numpy()).max())
-        if worst > 1e-3:
-            raise ValueError(f"the rebuilt {name} differs from {name}.onnx by {worst}")
+        check_against_onnx(module.eval(), bundle / f"{name}.onnx", torch.randn(1, 3, size, size, generator=g))
     if "weights" in manifest:
         state = torch.load(bundle / manifest["weights"]["file"], map_location="cpu", weights_only=False)["model"]
         agg = {k[len("aggregator."):]: v for k, v in state.items() if k.startswith("aggregator.")}

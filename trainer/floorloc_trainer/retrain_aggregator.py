@@ -264,6 +264,21 @@ def write_bundle(src: Path, out: Path, agg, new_cfg, meta: dict, evaluation: dic
     return manifest
 
 
+def add_frozen_stage_options(ap: argparse.ArgumentParser) -> None:
+    """The options of a stage trained against a bundle's frozen others on the
+    pool's cached tokens (here and in retrain_fusion)."""
+    ap.add_argument("--weight-decay", type=float, default=0.05)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--sigma", type=float, default=2.0)
+    ap.add_argument("--floors", type=int, default=3200, help="training floors of the pool")
+    ap.add_argument("--walks", type=int, default=2)
+    ap.add_argument("--val-floors", type=int, default=60)
+    ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--cache", default=".cache")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", required=True, help="the bundle whose other stages stay frozen")
@@ -274,18 +289,9 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--weight-decay", type=float, default=0.05)
-    ap.add_argument("--warmup", type=int, default=100)
-    ap.add_argument("--sigma", type=float, default=2.0)
-    ap.add_argument("--floors", type=int, default=3200, help="training floors of the pool")
-    ap.add_argument("--walks", type=int, default=2)
-    ap.add_argument("--val-floors", type=int, default=60)
-    ap.add_argument("--val-every", type=int, default=250)
+    add_frozen_stage_options(ap)
     ap.add_argument("--test-floors", type=int, default=150)
     ap.add_argument("--test-walks", type=int, default=6)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--cache", default=".cache")
     ap.add_argument("--save", help="also write the trained aggregator's state dict and meta here (.pt)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)

@@ -30,7 +30,7 @@ import torch
 
 from .from_bundle import bundle_config, freeze_batchnorms, fusion_from_onnx
 from .losses import total_loss
-from .retrain_aggregator import Stages, pool_tokens
+from .retrain_aggregator import Stages, add_frozen_stage_options, pool_tokens
 from .train import load_or_build_pool, load_or_build_rooms, lr_at
 
 
@@ -63,16 +63,7 @@ def main(argv=None):
     ap.add_argument("--plans", type=int, default=4, help="floorplans per step")
     ap.add_argument("--frames-per-plan", type=int, default=8)
     ap.add_argument("--lr", type=float, default=5e-4)
-    ap.add_argument("--weight-decay", type=float, default=0.05)
-    ap.add_argument("--warmup", type=int, default=100)
-    ap.add_argument("--sigma", type=float, default=2.0)
-    ap.add_argument("--floors", type=int, default=3200)
-    ap.add_argument("--walks", type=int, default=2)
-    ap.add_argument("--val-floors", type=int, default=60)
-    ap.add_argument("--val-every", type=int, default=250)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--cache", default=".cache")
+    add_frozen_stage_options(ap)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     bundle, out = Path(args.bundle), Path(args.out)
