@@ -157,6 +157,17 @@ def tiny_pooled() -> ModelConfig:
     return replace(tiny(), aggregator_kind="pooled")
 
 
+def tiny_pooled_h16() -> ModelConfig:
+    """`tiny-pooled` with a position head of 16 channels instead of 32: its
+    two 3x3 blocks at 48x48 are most of the fusion stage in tract (5.7 of
+    12 ms; 30 -> 16 and 16 -> 16 channels cost a third of 46 -> 32 and
+    32 -> 32). The same encoders and aggregator, so a bundle's fusion can be
+    retrained to it alone (retrain_fusion --config)."""
+    from dataclasses import replace
+
+    return replace(tiny_pooled(), head_channels=16)
+
+
 def tiny_geo() -> ModelConfig:
     """`tiny` with the geometric match (36 yaw bins = its ray directions)."""
     from dataclasses import replace
@@ -198,7 +209,8 @@ def tiny_rooms(kind: str):
     return make
 
 
-CONFIGS = {"paper": paper, "tiny": tiny, "tiny-pooled": tiny_pooled, "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
+CONFIGS = {"paper": paper, "tiny": tiny, "tiny-pooled": tiny_pooled, "tiny-pooled-h16": tiny_pooled_h16,
+           "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
            "tiny-walls": tiny_walls, "tiny-yawctx": tiny_yaw_context,
            "tiny-spread": tiny_rooms("spread"), "tiny-attn": tiny_rooms("attn")}
 

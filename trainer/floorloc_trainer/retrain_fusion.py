@@ -14,7 +14,19 @@ terms, the semantic match's room types against the pool's room maps).
 Without the plan images in the loop there is no plan augmentation: what
 the pool's 3,200 floors bring in its place is four times the floors.
 
-Writes <out>/fusion.pt (state dict and meta) and <out>/log.jsonl.
+`--config NAME` trains a fusion of another configuration with the
+bundle's encoders and aggregator (e.g. `tiny-pooled-h16`, a lighter
+position head): every parameter of the bundle's fusion with the same name
+and shape is copied, the rest start fresh, and the fresh BatchNorms learn
+their statistics.
+
+    python -m floorloc_trainer.retrain_fusion --bundle ../models/sloft-tiny \
+        --config tiny-pooled-h16 --out runs/h16 --steps 2500 --lr 1e-3
+
+Writes <out>/fusion.pt (the fusion's state dict and meta), <out>/log.jsonl
+and <out>/last.pt: the whole model (the bundle's encoders and aggregator,
+this fusion) as a checkpoint that `evaluate` and `export` read with
+`--config` (the bundle's own config name when --config is not given).
 Deterministic from --seed up to floating-point noise.
 """
 from __future__ import annotations
@@ -28,10 +40,51 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .from_bundle import bundle_config, freeze_batchnorms, fusion_from_onnx
+from . import config as configs
+from .from_bundle import bundle_config, freeze_batchnorms, fusion_from_onnx, model_from_bundle
 from .losses import total_loss
+from .model import SLoFT, Fusion
 from .retrain_aggregator import Stages, add_frozen_stage_options, pool_tokens
-from .train import load_or_build_pool, load_or_build_rooms, lr_at
+from .train import host_description, load_or_build_pool, load_or_build_rooms, lr_at
+
+# what a fusion of another configuration must share with the bundle's stages
+SHARED_FIELDS = ("floorplan", "image", "dim", "max_frames", "aggregator_kind", "aggregator_layers",
+                 "aggregator_heads", "aggregator_mlp_ratio", "aggregator_summaries", "mean", "std",
+                 "room_classes")
+
+
+def fusion_like(src: Fusion, cfg, seed: int) -> tuple[Fusion, list[str]]:
+    """A fusion of configuration cfg starting from src: each entry of src's
+    state with the same name and shape is copied, the others keep their
+    fresh initialisation (seeded). Returns it (eval mode) and the names of
+    the fresh entries."""
+    torch.manual_seed(seed)
+    dst = Fusion(cfg)
+    have, state = src.state_dict(), dst.state_dict()
+    fresh = [k for k, v in state.items() if k not in have or have[k].shape != v.shape]
+    dst.load_state_dict({k: (v if k in fresh else have[k].clone()) for k, v in state.items()})
+    return dst.eval(), fresh
+
+
+def train_mode(fusion: Fusion, fresh: list[str]) -> Fusion:
+    """Training mode with the BatchNorms that came from the bundle frozen
+    (folded at export: fixed affine maps) and the fresh ones learning."""
+    freeze_batchnorms(fusion.train())
+    for name, m in fusion.named_modules():
+        if isinstance(m, torch.nn.BatchNorm2d) and f"{name}.running_mean" in fresh:
+            m.train()
+    return fusion
+
+
+def whole_model(bundle: Path, cfg, fusion: Fusion) -> SLoFT:
+    """The bundle's encoders and aggregator with this fusion, as one model of
+    configuration cfg (eval mode)."""
+    src = model_from_bundle(bundle)
+    state = {k: v for k, v in src.state_dict().items() if not k.startswith("fusion.")}
+    state |= {f"fusion.{k}": v for k, v in fusion.state_dict().items()}
+    model = SLoFT(cfg)
+    model.load_state_dict(state)
+    return model.eval()
 
 
 @torch.no_grad()
@@ -47,7 +100,6 @@ def quick_val(fusion, plans, frames, pool) -> dict:
             h = np.where(fs.valid, heat[t], -np.inf)
             r, c = np.unravel_index(int(np.argmax(h)), h.shape)
             errs.append(math.hypot(c + 0.5 - fs.xy[0, t, 0], r + 0.5 - fs.xy[0, t, 1]) / fs.scale / fs.ppm)
-    freeze_batchnorms(fusion.train())
     e = np.asarray(errs)
     return {"r_1m": round(float((e <= 1).mean()), 4), "median_xy_m": round(float(np.median(e)), 3),
             "frames": len(e)}
@@ -63,13 +115,26 @@ def main(argv=None):
     ap.add_argument("--plans", type=int, default=4, help="floorplans per step")
     ap.add_argument("--frames-per-plan", type=int, default=8)
     ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--config", choices=sorted(configs.CONFIGS),
+                    help="train a fusion of this configuration (its encoders and aggregator those of the bundle); "
+                         "default: the bundle's own")
     add_frozen_stage_options(ap)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     bundle, out = Path(args.bundle), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg, _ = bundle_config(bundle)
-    fusion = fusion_from_onnx(bundle, cfg)
+    cfg, manifest = bundle_config(bundle)
+    fusion, fresh = fusion_from_onnx(bundle, cfg), []
+    config_name = manifest.get("training", {}).get("config") or "tiny-pooled"
+    if args.config:
+        new_cfg = configs.get(args.config)
+        differ = [f for f in SHARED_FIELDS if getattr(new_cfg, f) != getattr(cfg, f)]
+        if differ:
+            raise SystemExit(f"--config {args.config} differs from the bundle's stages in {', '.join(differ)}; "
+                             "only the fusion may change")
+        fusion, fresh = fusion_like(fusion, new_cfg, args.seed)
+        cfg, config_name = new_cfg, args.config
+        print(f"fusion of {args.config}: {len(fresh)} fresh entries ({', '.join(sorted({k.split('.')[0] for k in fresh}))})")
     stages = Stages(bundle, cfg, None, fusion, args.threads)
 
     t0 = time.time()
@@ -91,7 +156,7 @@ def main(argv=None):
 
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    freeze_batchnorms(fusion.train())
+    train_mode(fusion, fresh)
     named = [(n, p) for n, p in fusion.named_parameters()]
     decay = [p for n, p in named if p.ndim >= 2]
     no_decay = [p for n, p in named if p.ndim < 2]
@@ -130,6 +195,7 @@ def main(argv=None):
         done = step + 1
         if done % args.val_every == 0 or done == args.steps:
             rec["val"] = quick_val(fusion, vplans, vframes, val_pool)
+            train_mode(fusion, fresh)
             rec["minutes"] = round((time.time() - t1) / 60, 2)
             history.append({"step": done, "val": rec["val"], "minutes": rec["minutes"]})
             tqdm.write(f"step {done}: val {rec['val']} ({rec['minutes']} min)")
@@ -137,7 +203,20 @@ def main(argv=None):
                                                                  "args": vars(args)}}, out / "fusion.pt")
         log.write(json.dumps(rec) + "\n")
     log.close()
-    print(f"trained {args.steps} steps in {(time.time() - t1) / 60:.1f} min")
+    minutes = (time.time() - t1) / 60
+    print(f"trained {args.steps} steps in {minutes:.1f} min")
+    meta = {"config": config_name, "seed": args.seed, "steps": args.steps, "train_floors": args.floors,
+            "walks_per_floor": args.walks, "batch": args.plans * args.frames_per_plan,
+            "train_minutes": round(minutes, 1), "data_minutes": round((t1 - t0) / 60, 1),
+            "data": f"the frozen encoders' tokens of the training pool: {args.floors} floors x {args.walks} walks "
+                    "x 7 frames",
+            "trained": "fusion only (retrain_fusion), against the bundle's frozen encoders and aggregator",
+            "fresh": sorted({k.rsplit(".", 1)[0] for k in fresh}), "history": history,
+            "init_bundle": {"version": manifest["version"], "training": manifest.get("training")},
+            "precision": "fp32", "host": host_description(), "args": vars(args)}
+    model = whole_model(bundle, cfg, fusion.eval())
+    torch.save({"model": model.state_dict(), "meta": meta}, out / "last.pt")
+    print(f"wrote {out / 'last.pt'} (evaluate / export --config {config_name} --checkpoint {out / 'last.pt'})")
 
 
 if __name__ == "__main__":
