@@ -12,8 +12,11 @@
 # see trainer/README.md, "The pooled aggregator". Last, the whole model
 # trains on from that bundle's weights on the same larger pool, twice
 # (MORE_STEPS, then MORE_STEPS2 at half the learning rate; 46.6 and 32.7
-# minutes in float32 on the Skylake-SP host), and the second is exported as
-# the shipped version; trainer/README.md, "More floors".
+# minutes in float32 on the Skylake-SP host). Last, the fusion stage alone is
+# trained again with a 16-channel position head against that bundle's frozen
+# encoders (retrain_fusion --config tiny-pooled-h16, H16_STEPS; 34.1 minutes
+# there) and exported as the shipped version; trainer/README.md, "More floors"
+# and "A lighter position head".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
@@ -30,6 +33,8 @@ MORE_RUN="${MORE_RUN:-runs/tiny-more}"
 MORE_STEPS="${MORE_STEPS:-2600}"
 MORE_RUN2="${MORE_RUN2:-runs/tiny-more2}"
 MORE_STEPS2="${MORE_STEPS2:-2200}"
+H16_RUN="${H16_RUN:-runs/h16}"
+H16_STEPS="${H16_STEPS:-3000}"
 AGG_STEPS="${AGG_STEPS:-2000}"
 AGG_FLOORS="${AGG_FLOORS:-3200}"
 AGG_WALKS="${AGG_WALKS:-2}"
@@ -57,5 +62,12 @@ more_floors() {
 # 0.7.0: every stage trained on from 0.6.0's weights, on four times the floors;
 # 0.8.0: a second round from 0.7.0's weights at half the learning rate
 more_floors "$MORE_RUN" "$MORE_STEPS" 1e-3 0 0.7.0
-more_floors "$MORE_RUN2" "$MORE_STEPS2" 5e-4 1 "${VERSION:-0.8.0}"
+more_floors "$MORE_RUN2" "$MORE_STEPS2" 5e-4 1 0.8.0
+# 0.9.0: 0.8.0's encoders and aggregator with a fusion stage of a lighter head
+$PY -m floorloc_trainer.retrain_fusion --bundle ../models/sloft-tiny --config tiny-pooled-h16 --out "$H16_RUN" \
+  --steps "$H16_STEPS" --lr 1e-3 --val-every 500 --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --seed 0 --threads "$THREADS"
+$PY -m floorloc_trainer.evaluate --config tiny-pooled-h16 --checkpoint "$H16_RUN/last.pt" --out "$H16_RUN/eval.json"
+rm -rf ../models/sloft-tiny
+$PY -m floorloc_trainer.export --config tiny-pooled-h16 --checkpoint "$H16_RUN/last.pt" --evaluation "$H16_RUN/eval.json" \
+  --fixtures --keep-weights --version "${VERSION:-0.9.0}" --out ../models/sloft-tiny
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo
