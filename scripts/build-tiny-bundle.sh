@@ -63,11 +63,12 @@ more_floors() {
 # 0.8.0: a second round from 0.7.0's weights at half the learning rate
 more_floors "$MORE_RUN" "$MORE_STEPS" 1e-3 0 0.7.0
 more_floors "$MORE_RUN2" "$MORE_STEPS2" 5e-4 1 0.8.0
-# 0.9.0: 0.8.0's encoders and aggregator with a fusion stage of a lighter head
+# 0.9.x: 0.8.0's encoders and aggregator with a fusion stage of a lighter head
+# (0.9.1 is 0.9.0 in the exported form of the current model code)
 $PY -m floorloc_trainer.retrain_fusion --bundle ../models/sloft-tiny --config tiny-pooled-h16 --out "$H16_RUN" \
   --steps "$H16_STEPS" --lr 1e-3 --val-every 500 --floors "$AGG_FLOORS" --walks "$AGG_WALKS" --seed 0 --threads "$THREADS"
 $PY -m floorloc_trainer.evaluate --config tiny-pooled-h16 --checkpoint "$H16_RUN/last.pt" --out "$H16_RUN/eval.json"
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny-pooled-h16 --checkpoint "$H16_RUN/last.pt" --evaluation "$H16_RUN/eval.json" \
-  --fixtures --keep-weights --version "${VERSION:-0.9.0}" --out ../models/sloft-tiny
+  --fixtures --keep-weights --version "${VERSION:-0.9.1}" --out ../models/sloft-tiny
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo

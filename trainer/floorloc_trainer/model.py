@@ -66,10 +66,6 @@ def mean_rows(x: torch.Tensor) -> torch.Tensor:
     return torch.matmul(w, x)[:, 0]
 
 
-def log_softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
-    return x - torch.logsumexp(x, dim=dim, keepdim=True)
-
-
 @torch.no_grad()
 def fold_layer_norms(module: nn.Module, pairs) -> None:
     """For export: each named LayerNorm of module moves its scale and shift
@@ -694,7 +690,11 @@ class Fusion(nn.Module):
         match = torch.logsumexp(scores, dim=1, keepdim=True)  # [n, 1, g, g]
         x = self.blocks(torch.cat([x, scores, match, sem], dim=1))
         cell = match + sem + self.cell_refine(x)  # [n, 1, g, g]
-        sub = cell + log_softmax(self.heat(x), dim=1)  # [n, r*r, g, g]
+        # cell + log_softmax(h) over the r*r pixels, added as h + (cell - lse): one
+        # broadcast add over [n, r*r, g*g] where cell + (h - lse) made two, which
+        # tract ran as one slow chain (0.74 of the 16-channel stage's 7 ms)
+        h = self.heat(x).reshape(n, r * r, g * g)
+        sub = h + (cell.reshape(n, 1, g * g) - torch.logsumexp(h, dim=1, keepdim=True))  # [n, r*r, g*g]
         heat = sub.reshape(n, r, r, g, g).permute(0, 3, 1, 4, 2).reshape(n, 1, g * r, g * r)
         # per-cell position weights = softmax over cells of the cell logits
         w = softmax(cell.reshape(n, g * g), dim=1)[:, :, None]  # [n, g*g, 1]
