@@ -5,7 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
 echo "== trainer (pytest)"
-(cd trainer && ../.venv/bin/python -m pytest -q)
+(cd trainer && ../.venv/bin/python -m pytest -q --durations=8)
 echo "== service (cargo fmt --check, cargo test)"
 if cargo fmt --version >/dev/null 2>&1; then
   cargo fmt --check
