@@ -21,12 +21,13 @@ and shape is copied, the rest start fresh, and the fresh BatchNorms learn
 their statistics.
 
     python -m floorloc_trainer.retrain_fusion --bundle ../models/sloft-tiny \
-        --config tiny-pooled-h16 --out runs/h16 --steps 2500 --lr 1e-3
+        --config tiny-pooled-h16 --out runs/h16 --steps 3000 --lr 1e-3
 
 Writes <out>/fusion.pt (the fusion's state dict and meta), <out>/log.jsonl
 and <out>/last.pt: the whole model (the bundle's encoders and aggregator,
 this fusion) as a checkpoint that `evaluate` and `export` read with
-`--config` (the bundle's own config name when --config is not given).
+`--config` (the name of the bundle's own configuration when --config is
+not given).
 Deterministic from --seed up to floating-point noise.
 """
 from __future__ import annotations
@@ -125,7 +126,10 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     cfg, manifest = bundle_config(bundle)
     fusion, fresh = fusion_from_onnx(bundle, cfg), []
-    config_name = manifest.get("training", {}).get("config") or "tiny-pooled"
+    names = [n for n, make in configs.CONFIGS.items() if make() == cfg]
+    if not names and not args.config:
+        raise SystemExit("the bundle's configuration is none of the named ones; pass --config")
+    config_name = names[0] if names else None
     if args.config:
         new_cfg = configs.get(args.config)
         differ = [f for f in SHARED_FIELDS if getattr(new_cfg, f) != getattr(cfg, f)]
