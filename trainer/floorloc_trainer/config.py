@@ -215,6 +215,12 @@ CONFIGS = {"paper": paper, "tiny": tiny, "tiny-pooled": tiny_pooled, "tiny-poole
            "tiny-spread": tiny_rooms("spread"), "tiny-attn": tiny_rooms("attn")}
 
 
+def name_of(cfg: ModelConfig) -> str | None:
+    """The name under which CONFIGS makes exactly this configuration (a
+    bundle's, read back from its manifest), or None."""
+    return next((name for name, make in CONFIGS.items() if make() == cfg), None)
+
+
 def get(name: str) -> ModelConfig:
     try:
         return CONFIGS[name]()

@@ -126,10 +126,9 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     cfg, manifest = bundle_config(bundle)
     fusion, fresh = fusion_from_onnx(bundle, cfg), []
-    names = [n for n, make in configs.CONFIGS.items() if make() == cfg]
-    if not names and not args.config:
+    config_name = configs.name_of(cfg)
+    if config_name is None and not args.config:
         raise SystemExit("the bundle's configuration is none of the named ones; pass --config")
-    config_name = names[0] if names else None
     if args.config:
         new_cfg = configs.get(args.config)
         differ = [f for f in SHARED_FIELDS if getattr(new_cfg, f) != getattr(cfg, f)]

@@ -59,12 +59,14 @@ def test_training_from_a_bundle_starts_from_its_weights_and_keeps_its_folded_bat
     import json
     from pathlib import Path
 
-    from floorloc_trainer.from_bundle import model_from_bundle
+    from floorloc_trainer.from_bundle import bundle_config, model_from_bundle
     from floorloc_trainer.train import main
 
     bundle = Path(__file__).resolve().parents[2] / "models" / "sloft-tiny"
+    name = config.name_of(bundle_config(bundle)[0])
+    assert name is not None and name != "tiny"
     out = tmp_path / "run"
-    main(["--config", "tiny-pooled", "--init-bundle", str(bundle), "--out", str(out), "--steps", "2",
+    main(["--config", name, "--init-bundle", str(bundle), "--out", str(out), "--steps", "2",
           "--warmup", "1", "--floors", "2", "--walks", "1", "--val-floors", "2", "--batch-plans", "2",
           "--frames-per-plan", "2", "--cache", "", "--threads", "1"])
     state = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
@@ -80,5 +82,5 @@ def test_training_from_a_bundle_starts_from_its_weights_and_keeps_its_folded_bat
         k for k in start if k.startswith("image_encoder.") and k.endswith("weight"))
     delta = (trained[w] - start[w]).abs().max()
     assert 0 < float(delta) < 0.05 * float(start[w].abs().max())
-    with pytest.raises(SystemExit):  # the bundle is tiny-pooled: another config name cannot stand for it
+    with pytest.raises(SystemExit):  # another config name cannot stand for the bundle's
         main(["--config", "tiny", "--init-bundle", str(bundle), "--out", str(out), "--steps", "1", "--cache", ""])
