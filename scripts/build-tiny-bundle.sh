@@ -12,7 +12,7 @@
 # see trainer/README.md, "The pooled aggregator". Last, the whole model
 # trains on from that bundle's weights on the same larger pool, twice
 # (MORE_STEPS, then MORE_STEPS2 at half the learning rate; 46.6 and 32.7
-# minutes in float32 on the Skylake-SP host). Last, the fusion stage alone is
+# minutes in float32 on the Skylake-SP host). Then the fusion stage alone is
 # trained again with a 16-channel position head against that bundle's frozen
 # encoders (retrain_fusion --config tiny-pooled-h16, H16_STEPS; 34.1 minutes
 # there) and exported as the shipped version; trainer/README.md, "More floors"

@@ -51,7 +51,7 @@ from .train import host_description, load_or_build_pool, load_or_build_rooms, lr
 # what a fusion of another configuration must share with the bundle's stages
 SHARED_FIELDS = ("floorplan", "image", "dim", "max_frames", "aggregator_kind", "aggregator_layers",
                  "aggregator_heads", "aggregator_mlp_ratio", "aggregator_summaries", "mean", "std",
-                 "room_classes")
+                 "room_classes", "plan_walls")
 
 
 def fusion_like(src: Fusion, cfg, seed: int) -> tuple[Fusion, list[str]]:
@@ -111,7 +111,7 @@ def main(argv=None):
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", required=True, help="the bundle whose encoders stay frozen")
-    ap.add_argument("--out", required=True, help="folder for fusion.pt and log.jsonl")
+    ap.add_argument("--out", required=True, help="folder for fusion.pt, log.jsonl and last.pt (the whole model)")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--plans", type=int, default=4, help="floorplans per step")
     ap.add_argument("--frames-per-plan", type=int, default=8)
@@ -214,7 +214,7 @@ def main(argv=None):
             "data": f"the frozen encoders' tokens of the training pool: {args.floors} floors x {args.walks} walks "
                     "x 7 frames",
             "trained": "fusion only (retrain_fusion), against the bundle's frozen encoders and aggregator",
-            "fresh": sorted({k.rsplit(".", 1)[0] for k in fresh}), "history": history,
+            "fresh": fresh, "history": history,
             "init_bundle": {"version": manifest["version"], "training": manifest.get("training")},
             "precision": "fp32", "host": host_description(), "args": vars(args)}
     model = whole_model(bundle, cfg, fusion.eval())
