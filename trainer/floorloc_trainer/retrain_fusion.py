@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 from . import config as configs
-from .from_bundle import bundle_config, freeze_batchnorms, fusion_from_onnx, model_from_bundle
+from .from_bundle import bundle_config, freeze_batchnorms, model_from_bundle
 from .losses import total_loss
 from .model import SLoFT, Fusion
 from .retrain_aggregator import Stages, add_frozen_stage_options, pool_tokens
@@ -77,10 +77,9 @@ def train_mode(fusion: Fusion, fresh: list[str]) -> Fusion:
     return fusion
 
 
-def whole_model(bundle: Path, cfg, fusion: Fusion) -> SLoFT:
-    """The bundle's encoders and aggregator with this fusion, as one model of
-    configuration cfg (eval mode)."""
-    src = model_from_bundle(bundle)
+def whole_model(src: SLoFT, cfg, fusion: Fusion) -> SLoFT:
+    """src's encoders and aggregator (a bundle's, `from_bundle.model_from_bundle`)
+    with this fusion, as one model of configuration cfg (eval mode)."""
     state = {k: v for k, v in src.state_dict().items() if not k.startswith("fusion.")}
     state |= {f"fusion.{k}": v for k, v in fusion.state_dict().items()}
     model = SLoFT(cfg)
@@ -125,16 +124,19 @@ def main(argv=None):
     bundle, out = Path(args.bundle), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg, manifest = bundle_config(bundle)
-    fusion, fresh = fusion_from_onnx(bundle, cfg), []
     config_name = configs.name_of(cfg)
     if config_name is None and not args.config:
         raise SystemExit("the bundle's configuration is none of the named ones; pass --config")
+    new_cfg = configs.get(args.config) if args.config else cfg
+    differ = [f for f in SHARED_FIELDS if getattr(new_cfg, f) != getattr(cfg, f)]
+    if differ:
+        raise SystemExit(f"--config {args.config} differs from the bundle's stages in {', '.join(differ)}; "
+                         "only the fusion may change")
+    # the bundle's stages, rebuilt once: its fusion to start from, its encoders and
+    # aggregator for the whole-model checkpoint at the end
+    src = model_from_bundle(bundle)
+    fusion, fresh = src.fusion, []
     if args.config:
-        new_cfg = configs.get(args.config)
-        differ = [f for f in SHARED_FIELDS if getattr(new_cfg, f) != getattr(cfg, f)]
-        if differ:
-            raise SystemExit(f"--config {args.config} differs from the bundle's stages in {', '.join(differ)}; "
-                             "only the fusion may change")
         fusion, fresh = fusion_like(fusion, new_cfg, args.seed)
         cfg, config_name = new_cfg, args.config
         print(f"fusion of {args.config}: {len(fresh)} fresh entries ({', '.join(sorted({k.split('.')[0] for k in fresh}))})")
@@ -217,7 +219,7 @@ def main(argv=None):
             "fresh": fresh, "history": history,
             "init_bundle": {"version": manifest["version"], "training": manifest.get("training")},
             "precision": "fp32", "host": host_description(), "args": vars(args)}
-    model = whole_model(bundle, cfg, fusion.eval())
+    model = whole_model(src, cfg, fusion.eval())
     torch.save({"model": model.state_dict(), "meta": meta}, out / "last.pt")
     print(f"wrote {out / 'last.pt'} (evaluate / export --config {config_name} --checkpoint {out / 'last.pt'})")
 

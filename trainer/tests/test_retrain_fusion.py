@@ -54,7 +54,7 @@ def test_the_whole_model_has_the_bundles_encoders_and_aggregator_and_the_new_fus
     cfg = config.tiny_pooled_h16()
     ref = model_from_bundle(BUNDLE)
     fusion, _ = fusion_like(ref.fusion, cfg, seed=1)
-    model = whole_model(BUNDLE, cfg, fusion)
+    model = whole_model(model_from_bundle(BUNDLE), cfg, fusion)
     assert model.cfg.head_channels == 16
     for name in ("floorplan_encoder", "image_encoder", "aggregator"):
         a, b = getattr(model, name).state_dict(), getattr(ref, name).state_dict()
