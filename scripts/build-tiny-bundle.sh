@@ -15,8 +15,10 @@
 # minutes in float32 on the Skylake-SP host). Then the fusion stage alone is
 # trained again with a 16-channel position head against that bundle's frozen
 # encoders (retrain_fusion --config tiny-pooled-h16, H16_STEPS; 34.1 minutes
-# there) and exported as the shipped version; trainer/README.md, "More floors"
-# and "A lighter position head".
+# there), exported as 0.9.1, and its yaw read off its yaw bins (retrain_fusion
+# --config tiny-yaw-readout --train fresh, READOUT_STEPS; 2.3 minutes) as the
+# shipped 0.10.0; trainer/README.md, "More floors", "A lighter position head"
+# and "Reading the yaw off its bins".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
@@ -35,6 +37,8 @@ MORE_RUN2="${MORE_RUN2:-runs/tiny-more2}"
 MORE_STEPS2="${MORE_STEPS2:-2200}"
 H16_RUN="${H16_RUN:-runs/h16}"
 H16_STEPS="${H16_STEPS:-3000}"
+READOUT_RUN="${READOUT_RUN:-runs/yawread2}"
+READOUT_STEPS="${READOUT_STEPS:-600}"
 AGG_STEPS="${AGG_STEPS:-2000}"
 AGG_FLOORS="${AGG_FLOORS:-3200}"
 AGG_WALKS="${AGG_WALKS:-2}"
@@ -70,5 +74,15 @@ $PY -m floorloc_trainer.retrain_fusion --bundle ../models/sloft-tiny --config ti
 $PY -m floorloc_trainer.evaluate --config tiny-pooled-h16 --checkpoint "$H16_RUN/last.pt" --out "$H16_RUN/eval.json"
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny-pooled-h16 --checkpoint "$H16_RUN/last.pt" --evaluation "$H16_RUN/eval.json" \
-  --fixtures --keep-weights --version "${VERSION:-0.9.1}" --out ../models/sloft-tiny
+  --fixtures --keep-weights --version 0.9.1 --out ../models/sloft-tiny
+# 0.10.0: 0.9.1 with its yaw read off its yaw bins (tiny-yaw-readout: no per-cell direction
+# refinement, the cells weighted towards the peak's), only the two parameters of its new
+# concentration map trained (READOUT_STEPS; 2.3 minutes here); the position path is 0.9.1's
+$PY -m floorloc_trainer.retrain_fusion --bundle ../models/sloft-tiny --config tiny-yaw-readout --train fresh \
+  --out "$READOUT_RUN" --steps "$READOUT_STEPS" --lr 1e-2 --val-every 200 --floors "$AGG_FLOORS" --walks "$AGG_WALKS" \
+  --seed 0 --threads "$THREADS"
+$PY -m floorloc_trainer.evaluate --config tiny-yaw-readout --checkpoint "$READOUT_RUN/last.pt" --out "$READOUT_RUN/eval.json"
+rm -rf ../models/sloft-tiny
+$PY -m floorloc_trainer.export --config tiny-yaw-readout --checkpoint "$READOUT_RUN/last.pt" \
+  --evaluation "$READOUT_RUN/eval.json" --fixtures --keep-weights --version "${VERSION:-0.10.0}" --out ../models/sloft-tiny
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo

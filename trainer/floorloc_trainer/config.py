@@ -75,6 +75,22 @@ class ModelConfig:
     # orientation heads read: each cell's yaw then sees 1 + 2 sum(d) cells of the grid across
     yaw_context: tuple[int, ...] = ()
     yaw_context_channels: int = 16
+    # the heading head (model.HeadingHead; 0 = none): plan tokens at half the token grid's
+    # resolution, heading_channels wide, modulated by a vector read from the image tokens'
+    # layout, then 3x3 blocks of these dilations; per-cell yaw-bin logits added to the match's
+    heading_channels: int = 0
+    heading_dilations: tuple[int, ...] = (1, 2, 4)
+    heading_view: int = 256  # width of the view vector that modulates the plan features
+    # the yaw and kappa outputs are the per-cell values weighted by softmax(orientation_sharpen x
+    # cell logits): 1 = the position distribution itself; larger moves them to the peak's cell (a
+    # spread or two-room distribution otherwise averages headings of places the camera is not)
+    orientation_sharpen: float = 1.0
+    # a learned per-cell direction added to the yaw bins' mean direction, through tanh (bundles up to
+    # 0.9.x). Trained beside the (|d|-1)^2 term it grew into a per-cell bias that hid the bins'
+    # heading; False: each cell's direction is the bins' mean direction itself (its length says
+    # how peaked they are), that term is dropped (losses.loss_weights), and the concentration is an
+    # affine map of that length (model.Fusion.kappa_a, kappa_b) in place of a 1x1 conv
+    dir_refine: bool = True
     # name of the generated data (pools, room maps) this configuration trains on:
     # configurations with the same input sizes share it ("" = name)
     data: str = ""
@@ -190,6 +206,31 @@ def tiny_walls() -> ModelConfig:
     return replace(tiny_geo(), name="sloft-tiny-walls", geo_plan="walls")
 
 
+def tiny_yaw_readout() -> ModelConfig:
+    """`tiny-pooled-h16` whose yaw is read off its yaw bins: no per-cell
+    direction refinement (dir_refine), and the cells weighted towards the
+    peak's (orientation_sharpen 2). On 0.9.1's weights, the validation
+    frames within 1 m of the truth had their yaw within 30 deg 15.9 % of the
+    time with the refinement, 46.7 % without it. Same stages otherwise, so
+    retrain_fusion --config can move a bundle's fusion to it."""
+    from dataclasses import replace
+
+    return replace(tiny_pooled_h16(), dir_refine=False, orientation_sharpen=2.0)
+
+
+def tiny_heading() -> ModelConfig:
+    """`tiny-pooled-h16` with the heading head (model.HeadingHead): a probe
+    (probe_yaw --view tokens --plan tokens) found the heading in the frozen
+    encoders' tokens, read as a crop of the plan tokens around the camera
+    modulated by the image tokens' layout, where the match's per-bin vectors
+    (one query vector against one cell's token) learned little; and its yaw is
+    read off the bins near the peak's cell (`tiny-yaw-readout`). Same encoders
+    and aggregator, so retrain_fusion can add it to a bundle's fusion."""
+    from dataclasses import replace
+
+    return replace(tiny_yaw_readout(), heading_channels=32)
+
+
 def tiny_yaw_context() -> ModelConfig:
     """`tiny` whose orientation heads also read dilated blocks over the plan
     around each cell (the blocks span 31 cells across; tiny's own two 3x3 blocks 5)."""
@@ -210,6 +251,7 @@ def tiny_rooms(kind: str):
 
 
 CONFIGS = {"paper": paper, "tiny": tiny, "tiny-pooled": tiny_pooled, "tiny-pooled-h16": tiny_pooled_h16,
+           "tiny-yaw-readout": tiny_yaw_readout, "tiny-heading": tiny_heading,
            "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
            "tiny-walls": tiny_walls, "tiny-yawctx": tiny_yaw_context,
            "tiny-spread": tiny_rooms("spread"), "tiny-attn": tiny_rooms("attn")}

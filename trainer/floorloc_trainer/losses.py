@@ -129,6 +129,13 @@ def geometry_losses(extra: dict, batch: dict) -> dict:
     }
 
 
+def loss_weights(cfg) -> dict:
+    """total_loss's weights that a configuration changes: without the per-cell
+    direction refinement (cfg.dir_refine False) a direction's length is how
+    peaked the yaw bins are, not a free output, so (|d|-1)^2 is dropped."""
+    return {} if cfg.dir_refine else {"norm": 0.0}
+
+
 def total_loss(out: dict, batch: dict, kappa_scale: float, kappa_offset: float, step: int,
                total_steps: int, sigma: float, weights: dict | None = None,
                cell_sigma: float = 1.0) -> tuple[torch.Tensor, dict]:

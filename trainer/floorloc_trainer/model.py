@@ -489,6 +489,50 @@ class DecoderLayer(nn.Module):
         return q + self.drop(self.ffn(self.ln_ffn(q)))
 
 
+class HeadingHead(nn.Module):
+    """Per-cell yaw-bin logits from the plan around each cell and the view's
+    layout (cfg.heading_channels > 0).
+
+    The view: the image tokens as their grid, a stride-2 3x3 block and a
+    linear map of the whole (flattened, so each place in the view has its
+    own weights: what is left, ahead, right) to a vector. The plan: its
+    tokens through a stride-2 3x3 block (half the token grid's resolution;
+    it depends on the floorplan alone, so the service folds it once per
+    floorplan), FiLM-modulated by the view vector, then 3x3 blocks of
+    growing dilation (cfg.heading_dilations: (1, 2, 4) span 29 token cells
+    across) and a 1x1 conv to the yaw bins. Each logit is repeated over the
+    2x2 token cells it covers (a broadcast and a reshape, no Resize). Its
+    output conv starts at zero, so a fusion it is added to answers as before.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        c, hc = cfg.dim, cfg.heading_channels
+        if cfg.floorplan.grid % 2 or cfg.image.grid % 2:
+            raise ValueError("the heading head halves the token grids: they must be even")
+        self.dim, self.gi = c, cfg.image.grid
+        self.view = conv_bn(c, 64, stride=2)
+        self.view_fc = nn.Linear(64 * (cfg.image.grid // 2) ** 2, cfg.heading_view)
+        self.film = nn.Linear(cfg.heading_view, 2 * hc)
+        self.plan = conv_bn(c, hc, stride=2)
+        self.blocks = nn.Sequential(*(conv_bn(hc, hc, dilation=d) for d in cfg.heading_dilations))
+        self.out = nn.Conv2d(hc, cfg.yaw_bins, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, img: torch.Tensor, plan_grid: torch.Tensor, repeat: int = 1) -> torch.Tensor:
+        """img [n, Ki, c], plan_grid [p, c, g, g] (n = p * repeat) -> [n, yaw_bins, g, g]."""
+        n, p = img.shape[0], plan_grid.shape[0]
+        v = self.view(img.transpose(1, 2).reshape(n, self.dim, self.gi, self.gi))
+        v = F.relu(self.view_fc(v.reshape(n, -1)))
+        gamma, beta = self.film(v).chunk(2, dim=1)
+        x = self.plan(plan_grid)  # [p, hc, g/2, g/2]
+        x = x[:, None].expand(p, repeat, *x.shape[1:]).reshape(n, *x.shape[1:])
+        x = self.out(self.blocks(x * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]))
+        k, h = x.shape[1], x.shape[2]
+        return x[:, :, :, None, :, None].expand(n, k, h, 2, h, 2).reshape(n, k, 2 * h, 2 * h)
+
+
 class Fusion(nn.Module):
     """One learnable query fused with image and floorplan tokens, then the
     position and orientation heads.
@@ -556,8 +600,17 @@ class Fusion(nn.Module):
             self.yaw_ctx = nn.Sequential(conv_bn(ch, cc, k=1), *(conv_bn(cc, cc, dilation=d) for d in cfg.yaw_context))
             ych = ch + cc
         self.yaw_refine = nn.Conv2d(ych, k, 1)
-        self.dir_refine = nn.Conv2d(ych, 2, 1)
-        self.kappa_head = nn.Conv2d(ych, 1, 1)
+        self.heading = HeadingHead(cfg) if cfg.heading_channels else None
+        self.sharpen = cfg.orientation_sharpen
+        self.dir_refine = nn.Conv2d(ych, 2, 1) if cfg.dir_refine else None
+        # the concentration logit per cell: a 1x1 conv on the head's features, or (cfg.dir_refine
+        # False) a learned map of the length of the cell's direction (how peaked its yaw bins are):
+        # kappa_a * |d| + kappa_b, starting near kappa 0.2 at |d| = 0.05 and 2.5 at 0.5 (0.9.1's bins
+        # on validation frames: median yaw errors 94 and 38 deg there). Two plain parameters, each
+        # used by one op, so that the exported graph keeps them as initializers (from_bundle)
+        self.kappa_head = nn.Conv2d(ych, 1, 1) if cfg.dir_refine else None
+        self.kappa_a = None if cfg.dir_refine else nn.Parameter(torch.tensor([6.0]))
+        self.kappa_b = None if cfg.dir_refine else nn.Parameter(torch.tensor([-6.1]))
         self.geometric = cfg.geometric
         if cfg.geometric:
             self._init_geometric(cfg)
@@ -565,10 +618,11 @@ class Fusion(nn.Module):
         self.register_buffer("bin_dirs", torch.stack([torch.cos(theta), torch.sin(theta)], dim=1))  # [k, 2]
         # priors: uniform sub-cell positions, a vague yaw (kappa ~ 1),
         # refinements starting at zero
-        for m in (self.cell_refine, self.heat, self.yaw_refine, self.dir_refine):
+        for m in (self.cell_refine, self.heat, self.yaw_refine) + ((self.dir_refine,) if cfg.dir_refine else ()):
             nn.init.zeros_(m.weight)
             nn.init.zeros_(m.bias)
-        nn.init.constant_(self.kappa_head.bias, math.log(1.0 / (cfg.kappa_scale - 1.0)))
+        if self.kappa_head is not None:
+            nn.init.constant_(self.kappa_head.bias, math.log(1.0 / (cfg.kappa_scale - 1.0)))
         # a pixel probability of ~1 % before training (focal loss practice):
         # match ~ log(yaw_bins), sub-cell log-probabilities ~ -log(r*r)
         nn.init.constant_(self.cell_refine.bias, -4.6 - math.log(k) + math.log(self.r * self.r))
@@ -696,17 +750,29 @@ class Fusion(nn.Module):
         h = self.heat(x).reshape(n, r * r, g * g)
         sub = h + (cell.reshape(n, 1, g * g) - torch.logsumexp(h, dim=1, keepdim=True))  # [n, r*r, g*g]
         heat = sub.reshape(n, r, r, g, g).permute(0, 3, 1, 4, 2).reshape(n, 1, g * r, g * r)
-        # per-cell position weights = softmax over cells of the cell logits
-        w = softmax(cell.reshape(n, g * g), dim=1)[:, :, None]  # [n, g*g, 1]
+        # per-cell orientation weights: softmax over cells of the cell logits (the position
+        # distribution), sharpened towards the peak's cell by cfg.orientation_sharpen
+        wl = cell.reshape(n, g * g)
+        w = softmax(wl if self.sharpen == 1.0 else wl * self.sharpen, dim=1)[:, :, None]  # [n, g*g, 1]
         yx = x if self.yaw_ctx is None else torch.cat([x, self.yaw_ctx(x)], dim=1)
-        yaw_logits = (scores + self.yaw_refine(yx)).reshape(n, k, g * g).transpose(1, 2)  # [n, g*g, k]
+        yaw_logits = scores + self.yaw_refine(yx)
+        if self.heading is not None:
+            yaw_logits = yaw_logits + self.heading(img, plan.transpose(1, 2).reshape(p, c, g, g), repeat)
+        yaw_logits = yaw_logits.reshape(n, k, g * g).transpose(1, 2)  # [n, g*g, k]
         mean_dir = torch.matmul(softmax(yaw_logits, dim=2), self.bin_dirs)  # [n, g*g, 2]
-        d_cell = torch.tanh(mean_dir + self.dir_refine(yx).reshape(n, 2, g * g).transpose(1, 2))
+        if self.dir_refine is None:  # the bins' circular mean (cfg.dir_refine)
+            d_cell = mean_dir
+        else:
+            d_cell = torch.tanh(mean_dir + self.dir_refine(yx).reshape(n, 2, g * g).transpose(1, 2))
         w_rows = w.transpose(1, 2)  # [n, 1, g*g]: sums over cells as matmuls (see mean_rows)
         d = torch.matmul(w_rows, d_cell)[:, 0]  # [n, 2]
         orientation = d / torch.sqrt((d * d).sum(dim=1, keepdim=True) + 1e-8)
-        k_cell = self.kappa_head(yx).reshape(n, g * g)
-        kappa = torch.sigmoid(torch.matmul(w_rows, k_cell[:, :, None])[:, 0])
+        if self.kappa_head is not None:
+            k_cell = self.kappa_head(yx).reshape(n, g * g)
+            kappa = torch.sigmoid(torch.matmul(w_rows, k_cell[:, :, None])[:, 0])
+        else:  # the same map of the lengths of each cell's direction and of the answer's
+            k_cell = torch.sqrt((d_cell * d_cell).sum(dim=2) + 1e-8) * self.kappa_a + self.kappa_b
+            kappa = torch.sigmoid(torch.sqrt((d * d).sum(dim=1, keepdim=True) + 1e-8) * self.kappa_a + self.kappa_b)
         if per_cell:
             return heat, orientation, kappa, {"d": d, "d_cell": d_cell, "k_cell": k_cell, "yaw_logits": yaw_logits,
                                               "cell": cell, "match": match, "img_room": img_room,

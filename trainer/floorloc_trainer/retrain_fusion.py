@@ -43,7 +43,8 @@ import torch
 
 from . import config as configs
 from .from_bundle import bundle_config, freeze_batchnorms, model_from_bundle
-from .losses import total_loss
+from .evaluate import yaw_diff_deg
+from .losses import loss_weights, total_loss
 from .model import SLoFT, Fusion
 from .retrain_aggregator import Stages, add_frozen_stage_options, pool_tokens
 from .train import host_description, load_or_build_pool, load_or_build_rooms, lr_at
@@ -67,10 +68,35 @@ def fusion_like(src: Fusion, cfg, seed: int) -> tuple[Fusion, list[str]]:
     return dst.eval(), fresh
 
 
-def train_mode(fusion: Fusion, fresh: list[str]) -> Fusion:
+# what `--train orientation` trains besides the fresh entries: the heads that
+# read the per-cell yaw-bin logits (the position path stays as the bundle has it)
+ORIENTATION = ("heading.", "yaw_refine.", "dir_refine.", "kappa_head.", "kappa_a", "kappa_b")
+
+
+def trained(fusion: Fusion, fresh: list[str], which: str) -> list[tuple[str, torch.nn.Parameter]]:
+    """The parameters that train (which: "all"; "orientation": the fresh
+    ones and ORIENTATION's; "fresh": the fresh ones alone); the others are
+    set not to need a gradient."""
+    if which not in ("all", "orientation", "fresh"):
+        raise ValueError(f"--train must be 'all', 'orientation' or 'fresh', not {which!r}")
+    named = list(fusion.named_parameters())
+    keep = [(n, p) for n, p in named
+            if which == "all" or n in fresh or (which == "orientation" and n.startswith(ORIENTATION))]
+    names = {n for n, _ in keep}
+    for n, p in named:
+        p.requires_grad_(n in names)
+    return keep
+
+
+def train_mode(fusion: Fusion, fresh: list[str], which: str = "all") -> Fusion:
     """Training mode with the BatchNorms that came from the bundle frozen
-    (folded at export: fixed affine maps) and the fresh ones learning."""
-    freeze_batchnorms(fusion.train())
+    (folded at export: fixed affine maps) and the fresh ones learning.
+    which "orientation" or "fresh": everything else in eval mode too (no dropout
+    in the frozen decoder: the position path answers exactly as the bundle's)."""
+    if which != "all":
+        fusion.eval()
+    else:
+        freeze_batchnorms(fusion.train())
     for name, m in fusion.named_modules():
         if isinstance(m, torch.nn.BatchNorm2d) and f"{name}.running_mean" in fresh:
             m.train()
@@ -89,19 +115,23 @@ def whole_model(src: SLoFT, cfg, fusion: Fusion) -> SLoFT:
 
 @torch.no_grad()
 def quick_val(fusion, plans, frames, pool) -> dict:
-    """R@1m and median error over every frame of each val floor's first walk."""
+    """R@1m, R@1m30deg and the median position and yaw errors over every
+    frame of each val floor's first walk."""
     fusion.eval()
-    errs = []
+    errs, yaw_errs = [], []
     for i, fs in enumerate(pool):
         img = torch.from_numpy(frames[i, 0].astype(np.float32))  # [T, K, C]
         plan = torch.from_numpy(plans[i:i + 1].astype(np.float32))
-        heat = fusion(img, plan, repeat=img.shape[0])[0][:, 0].numpy()
+        heat, orient, _ = fusion(img, plan, repeat=img.shape[0])
+        heat, orient = heat[:, 0].numpy(), orient.numpy()
         for t in range(img.shape[0]):
             h = np.where(fs.valid, heat[t], -np.inf)
             r, c = np.unravel_index(int(np.argmax(h)), h.shape)
             errs.append(math.hypot(c + 0.5 - fs.xy[0, t, 0], r + 0.5 - fs.xy[0, t, 1]) / fs.scale / fs.ppm)
-    e = np.asarray(errs)
-    return {"r_1m": round(float((e <= 1).mean()), 4), "median_xy_m": round(float(np.median(e)), 3),
+            yaw_errs.append(float(yaw_diff_deg(math.atan2(orient[t, 1], orient[t, 0]), fs.yaw[0, t])))
+    e, y = np.asarray(errs), np.asarray(yaw_errs)
+    return {"r_1m": round(float((e <= 1).mean()), 4), "r_1m_30deg": round(float(((e <= 1) & (y <= 30)).mean()), 4),
+            "median_xy_m": round(float(np.median(e)), 3), "median_yaw_deg": round(float(np.median(y)), 1),
             "frames": len(e)}
 
 
@@ -118,6 +148,10 @@ def main(argv=None):
     ap.add_argument("--config", choices=sorted(configs.CONFIGS),
                     help="train a fusion of this configuration (its encoders and aggregator those of the bundle); "
                          "default: the bundle's own")
+    ap.add_argument("--train", choices=("all", "orientation", "fresh"), default="all",
+                    help="orientation: only the fresh entries and the heads that read the yaw-bin logits train; "
+                         "fresh: only the fresh entries (either way the position path stays the bundle's, so its "
+                         "heatmap does not change)")
     add_frozen_stage_options(ap)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -161,8 +195,10 @@ def main(argv=None):
 
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    train_mode(fusion, fresh)
-    named = [(n, p) for n, p in fusion.named_parameters()]
+    named = trained(fusion, fresh, args.train)
+    print(f"training {sum(p.numel() for _, p in named):,} of {sum(p.numel() for p in fusion.parameters()):,} "
+          f"parameters ({args.train})")
+    train_mode(fusion, fresh, args.train)
     decay = [p for n, p in named if p.ndim >= 2]
     no_decay = [p for n, p in named if p.ndim < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
@@ -190,17 +226,18 @@ def main(argv=None):
                  "frame_room": torch.from_numpy(rooms[rows, ij[:, 1], ij[:, 0]].astype(np.int64))}
         heat, orient, kappa, extra = fusion(img, plan, per_cell=True, repeat=k)
         loss, terms = total_loss({"heatmap": heat, "orientation": orient, "kappa": kappa, "extra": extra}, batch,
-                                 cfg.kappa_scale, cfg.kappa_offset, args.steps, args.steps, args.sigma)
+                                 cfg.kappa_scale, cfg.kappa_offset, args.steps, args.steps, args.sigma,
+                                 weights=loss_weights(cfg))
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(fusion.parameters(), 2.0)
+        torch.nn.utils.clip_grad_norm_([p for _, p in named], 2.0)
         opt.step()
         bar.set_postfix(loss=f"{float(loss):.3f}", cell=f"{terms['cell']:.2f}", vm=f"{terms['vm']:.2f}")
         rec = {"step": step, "loss": float(loss.detach()), **terms}
         done = step + 1
         if done % args.val_every == 0 or done == args.steps:
             rec["val"] = quick_val(fusion, vplans, vframes, val_pool)
-            train_mode(fusion, fresh)
+            train_mode(fusion, fresh, args.train)
             rec["minutes"] = round((time.time() - t1) / 60, 2)
             history.append({"step": done, "val": rec["val"], "minutes": rec["minutes"]})
             tqdm.write(f"step {done}: val {rec['val']} ({rec['minutes']} min)")
@@ -215,7 +252,9 @@ def main(argv=None):
             "train_minutes": round(minutes, 1), "data_minutes": round((t1 - t0) / 60, 1),
             "data": f"the frozen encoders' tokens of the training pool: {args.floors} floors x {args.walks} walks "
                     "x 7 frames",
-            "trained": "fusion only (retrain_fusion), against the bundle's frozen encoders and aggregator",
+            "trained": "fusion only (retrain_fusion), against the bundle's frozen encoders and aggregator"
+                       + {"all": "", "orientation": "; only its fresh parameters and orientation heads",
+                          "fresh": "; only its fresh parameters"}[args.train],
             "fresh": fresh, "history": history,
             "init_bundle": {"version": manifest["version"], "training": manifest.get("training")},
             "precision": "fp32", "host": host_description(), "args": vars(args)}

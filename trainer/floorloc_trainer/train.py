@@ -23,7 +23,7 @@ import torch
 from . import config as configs
 from . import world
 from .data import Batcher, build_pool, build_room_maps, frames_to_tensor
-from .losses import total_loss
+from .losses import loss_weights, total_loss
 from .model import SLoFT
 
 
@@ -356,7 +356,7 @@ def main(argv=None):
                 batch[k] = batch[k].to(device)
         outs = forward(model, batch, device, args.precision)
         loss, terms = total_loss(outs, batch, cfg.kappa_scale, cfg.kappa_offset, step, args.steps, args.sigma,
-                                 cell_sigma=args.cell_sigma)
+                                 weights=loss_weights(cfg), cell_sigma=args.cell_sigma)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), 2.0)

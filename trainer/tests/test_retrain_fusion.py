@@ -8,9 +8,10 @@ import torch
 
 from floorloc_trainer import config
 from floorloc_trainer.export import load_model
+from floorloc_trainer.losses import loss_weights
 from floorloc_trainer.from_bundle import model_from_bundle
 from floorloc_trainer.model import Fusion
-from floorloc_trainer.retrain_fusion import fusion_like, main, train_mode, whole_model
+from floorloc_trainer.retrain_fusion import ORIENTATION, fusion_like, main, train_mode, trained, whole_model
 
 BUNDLE = Path(__file__).resolve().parents[2] / "models" / "sloft-tiny"
 
@@ -73,3 +74,86 @@ def test_a_config_whose_encoders_or_aggregator_differ_is_refused_before_any_work
     with pytest.raises(SystemExit, match="aggregator_kind"):
         main(["--bundle", str(BUNDLE), "--config", "tiny", "--out", str(tmp_path / "run"), "--cache", ""])
     assert not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_the_heading_head_starts_silent_and_orientation_training_leaves_the_position_path_as_it_was():
+    torch.manual_seed(4)
+    src = Fusion(config.tiny_yaw_readout()).eval()
+    cfg = config.tiny_heading()
+    dst, fresh = fusion_like(src, cfg, seed=0)
+    assert {k.split(".")[0] for k in fresh} == {"heading"}
+    g = torch.Generator().manual_seed(0)
+    img, plan = torch.randn(6, 256, 96, generator=g), torch.randn(2, 2304, 96, generator=g)
+    with torch.no_grad():
+        ref = src(img, plan, per_cell=True, repeat=3)
+        got = dst(img, plan, per_cell=True, repeat=3)
+    # a zero output conv: the same answers
+    for a, b in zip(got[:3], ref[:3]):
+        assert torch.equal(a, b)
+    assert torch.equal(got[3]["yaw_logits"], ref[3]["yaw_logits"])
+    # the heading's logits: one per 2x2 token cells, so equal within each block
+    with torch.no_grad():
+        torch.nn.init.normal_(dst.heading.out.weight)
+        h = dst.heading(img, plan.transpose(1, 2).reshape(2, 96, 48, 48), repeat=3)
+    assert h.shape == (6, cfg.yaw_bins, 48, 48)
+    assert torch.equal(h[..., 0::2, 0::2], h[..., 1::2, 1::2]) and torch.equal(h[..., 0::2, :], h[..., 1::2, :])
+    assert h[..., 0::2, 0::2].std(dim=(2, 3)).min() > 0  # and differ from block to block
+    # --train orientation: the fresh head and the orientation heads learn, the rest is frozen and in
+    # eval mode (no dropout), so a training step's heatmap is the bundle's
+    named = dict(trained(dst, fresh, "orientation"))
+    assert all(k.startswith(ORIENTATION) for k in named) and any(k.startswith("heading.") for k in named)
+    assert not any(p.requires_grad for k, p in dst.named_parameters() if k not in named)
+    train_mode(dst, fresh, "orientation")
+    bns = [m for m in dst.heading.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert bns and all(m.training for m in bns) and not any(m.training for m in dst.layers.modules())
+    heat, orient, kappa, extra = dst(img, plan, per_cell=True, repeat=3)
+    assert torch.equal(heat, ref[0]) and not heat.requires_grad
+    (extra["yaw_logits"].sum() + orient.sum() + kappa.sum()).backward()
+    assert dst.heading.out.weight.grad is not None
+    assert all(p.grad is None for k, p in dst.named_parameters() if k.startswith(("layers.", "blocks.", "heat.")))
+    with pytest.raises(ValueError, match="orientation"):
+        trained(dst, fresh, "position")
+    assert [k for k, _ in trained(dst, fresh, "fresh")] == [k for k, _ in dst.named_parameters() if k in fresh]
+
+
+def test_the_yaw_readout_is_the_bins_circular_mean_near_the_peak_and_its_kappa_grows_with_its_length():
+    torch.manual_seed(5)
+    src = Fusion(config.tiny_pooled_h16()).eval()
+    cfg = config.tiny_yaw_readout()
+    dst, fresh = fusion_like(src, cfg, seed=0)
+    # 0.9.x's weights carry over but for the direction refinement and the kappa conv it drops
+    assert fresh == ["kappa_a", "kappa_b"] and dst.dir_refine is None and dst.kappa_head is None
+    g = torch.Generator().manual_seed(1)
+    img, plan = torch.randn(4, 256, 96, generator=g), torch.randn(1, 2304, 96, generator=g)
+    with torch.no_grad():
+        heat, orient, kappa, ex = dst(img, plan, per_cell=True, repeat=4)
+        ref = src(img, plan, per_cell=True, repeat=4)
+    assert torch.equal(heat, ref[0]) and torch.equal(ex["yaw_logits"], ref[3]["yaw_logits"])
+    bins = torch.softmax(ex["yaw_logits"], dim=2)
+    assert torch.allclose(ex["d_cell"], bins @ dst.bin_dirs, atol=1e-6)
+    w = torch.softmax(ex["cell"].reshape(4, -1) * cfg.orientation_sharpen, dim=1)
+    d = (w[:, None] @ ex["d_cell"])[:, 0]
+    assert torch.allclose(ex["d"], d, atol=1e-6)
+    assert torch.allclose(orient, d / torch.sqrt((d * d).sum(dim=1, keepdim=True) + 1e-8), atol=1e-5)
+    # kappa: an increasing map of the answer's length, the same map per cell
+    a, b = dst.kappa_a, dst.kappa_b
+    assert a > 0
+    assert torch.allclose(kappa[:, 0], torch.sigmoid(a * d.norm(dim=1) + b), atol=1e-6)
+    assert torch.allclose(ex["k_cell"], a * torch.sqrt((ex["d_cell"] ** 2).sum(dim=2) + 1e-8) + b, atol=1e-5)
+    # and the (|d|-1)^2 term goes: the length is not a free output here
+    assert loss_weights(cfg) == {"norm": 0.0} and loss_weights(config.tiny_pooled_h16()) == {}
+
+
+def test_the_shipped_bundles_fusion_comes_back_from_its_onnx_file_whole():
+    # every parameter, the concentration map's included, is an initializer of fusion.onnx
+    # (fusion_from_onnx checks the rebuilt stage against the file in onnxruntime)
+    from floorloc_trainer.from_bundle import fusion_from_onnx
+    import json
+
+    fusion = fusion_from_onnx(BUNDLE)
+    cfg = json.loads((BUNDLE / "manifest.json").read_text())["config"]
+    if not cfg.get("dir_refine", True):
+        shipped = torch.load(BUNDLE / "weights.pt", map_location="cpu")
+        shipped = shipped.get("model", shipped)
+        for k in ("kappa_a", "kappa_b"):
+            assert torch.allclose(getattr(fusion, k), shipped[f"fusion.{k}"]), k
