@@ -16,7 +16,7 @@
 # trained again with a 16-channel position head against that bundle's frozen
 # encoders (retrain_fusion --config tiny-pooled-h16, H16_STEPS; 34.1 minutes
 # there), exported as 0.9.1, and its yaw read off its yaw bins (retrain_fusion
-# --config tiny-yaw-readout --train fresh, READOUT_STEPS; 2.3 minutes) as the
+# --config tiny-yaw-readout --train fresh, READOUT_STEPS; 2.3-4.0 minutes) as the
 # shipped 0.10.0; trainer/README.md, "More floors", "A lighter position head"
 # and "Reading the yaw off its bins".
 set -euo pipefail
@@ -77,7 +77,7 @@ $PY -m floorloc_trainer.export --config tiny-pooled-h16 --checkpoint "$H16_RUN/l
   --fixtures --keep-weights --version 0.9.1 --out ../models/sloft-tiny
 # 0.10.0: 0.9.1 with its yaw read off its yaw bins (tiny-yaw-readout: no per-cell direction
 # refinement, the cells weighted towards the peak's), only the two parameters of its new
-# concentration map trained (READOUT_STEPS; 2.3 minutes here); the position path is 0.9.1's
+# concentration map trained (READOUT_STEPS; 2.3-4.0 minutes here); the position path is 0.9.1's
 $PY -m floorloc_trainer.retrain_fusion --bundle ../models/sloft-tiny --config tiny-yaw-readout --train fresh \
   --out "$READOUT_RUN" --steps "$READOUT_STEPS" --lr 1e-2 --val-every 200 --floors "$AGG_FLOORS" --walks "$AGG_WALKS" \
   --seed 0 --threads "$THREADS"

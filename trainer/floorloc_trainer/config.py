@@ -211,7 +211,9 @@ def tiny_yaw_readout() -> ModelConfig:
     direction refinement (dir_refine), and the cells weighted towards the
     peak's (orientation_sharpen 2). On 0.9.1's weights, the validation
     frames within 1 m of the truth had their yaw within 30 deg 15.9 % of the
-    time with the refinement, 46.7 % without it. Same stages otherwise, so
+    time as 0.9.1 reads it (the refinement, cells weighted by the position
+    distribution), 40.2 % without the refinement and 46.7 % with the cells
+    sharpened too. Same stages otherwise, so
     retrain_fusion --config can move a bundle's fusion to it."""
     from dataclasses import replace
 

@@ -497,10 +497,11 @@ class HeadingHead(nn.Module):
     linear map of the whole (flattened, so each place in the view has its
     own weights: what is left, ahead, right) to a vector. The plan: its
     tokens through a stride-2 3x3 block (half the token grid's resolution;
-    it depends on the floorplan alone, so the service folds it once per
-    floorplan), FiLM-modulated by the view vector, then 3x3 blocks of
-    growing dilation (cfg.heading_dilations: (1, 2, 4) span 29 token cells
-    across) and a 1x1 conv to the yaw bins. Each logit is repeated over the
+    it depends on the floorplan alone, so the service's per-floorplan
+    fusion plans, `--fold-floorplans`, would constant-fold it),
+    FiLM-modulated by the view vector, then 3x3 blocks of growing dilation
+    (cfg.heading_dilations: (1, 2, 4) span about 30 token cells across) and
+    a 1x1 conv to the yaw bins. Each logit is repeated over the
     2x2 token cells it covers (a broadcast and a reshape, no Resize). Its
     output conv starts at zero, so a fusion it is added to answers as before.
     """
@@ -771,8 +772,8 @@ class Fusion(nn.Module):
             k_cell = self.kappa_head(yx).reshape(n, g * g)
             kappa = torch.sigmoid(torch.matmul(w_rows, k_cell[:, :, None])[:, 0])
         else:  # the same map of the lengths of each cell's direction and of the answer's
-            k_cell = torch.sqrt((d_cell * d_cell).sum(dim=2) + 1e-8) * self.kappa_a + self.kappa_b
             kappa = torch.sigmoid(torch.sqrt((d * d).sum(dim=1, keepdim=True) + 1e-8) * self.kappa_a + self.kappa_b)
+            k_cell = torch.sqrt((d_cell * d_cell).sum(dim=2) + 1e-8) * self.kappa_a + self.kappa_b if per_cell else None
         if per_cell:
             return heat, orientation, kappa, {"d": d, "d_cell": d_cell, "k_cell": k_cell, "yaw_logits": yaw_logits,
                                               "cell": cell, "match": match, "img_room": img_room,

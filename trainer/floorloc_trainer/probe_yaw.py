@@ -155,13 +155,15 @@ class Samples:
         if self.view == "frames":
             x = frames_to_tensor(np.stack(frames), cfg.image.size, cfg.mean, cfg.std)
         else:
-            x = token_grid(torch.from_numpy(self.tokens[1][picked[:, 0], picked[:, 1], picked[:, 2]].astype(np.float32)))
+            rows = self.tokens[1][picked[:, 0], picked[:, 1], picked[:, 2]]
+            x = token_grid(torch.from_numpy(rows.astype(np.float32)))
         return x, crop, label
 
 
 def run(train: Samples, val: Samples, steps: int, mode: str, seed: int) -> dict:
     torch.manual_seed(seed)
-    net = Probe(train.view, train.plan, head=train.head)
+    dim = train.tokens[0].shape[-1] if train.tokens is not None else 96
+    net = Probe(train.view, train.plan, dim=dim, head=train.head)
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=1e-3, total_steps=steps, pct_start=0.1)
     vb = [val.batch(128, mode) for _ in range(4)]
@@ -182,7 +184,8 @@ def run(train: Samples, val: Samples, steps: int, mode: str, seed: int) -> dict:
             err = torch.cat([(lg.argmax(1) - y) % BINS for lg, y in logits])
             acc = float((err == 0).float().mean())
             near = float(((err <= 1) | (err == BINS - 1)).float().mean())
-            print(f"{mode:6s} view {train.view} plan {train.plan} head {train.head} jitter {train.jitter} rotate {train.rotate:.0f} step {step}: train CE {loss.item():.3f}, val CE {ce:.3f} "
+            print(f"{mode:6s} view {train.view} plan {train.plan} head {train.head} jitter {train.jitter} "
+                  f"rotate {train.rotate:.0f} step {step}: train CE {loss.item():.3f}, val CE {ce:.3f} "
                   f"(chance {math.log(BINS):.3f}), bin {acc:.1%}, within one bin {near:.1%} "
                   f"({time.time() - t0:.0f} s)", flush=True)
     return {"val_ce": ce, "bin": acc, "within_one_bin": near}
@@ -218,9 +221,9 @@ def main(argv=None):
         raise SystemExit("--view tokens / --plan tokens read a bundle's tokens: pass --bundle")
     if args.bundle and args.open_m > 0:
         raise SystemExit("--open-m holds out training floors; it does not combine with --bundle")
-    pool = load_or_build_pool("train", args.floors, cfg, args.walks, cache)
     if args.head == "dense" and args.plan != "tokens":
         raise SystemExit("--head dense reads the plan tokens: pass --plan tokens")
+    pool = load_or_build_pool("train", args.floors, cfg, args.walks, cache)
     kw = {"view": args.view, "plan": args.plan, "head": args.head, "jitter": args.jitter,
           "rotate": not args.no_rotate}
     if args.bundle:
@@ -238,7 +241,7 @@ def main(argv=None):
         train = Samples(pool, cfg, args.seed, tokens=(plans, frames), **kw)
         val = Samples(val_pool, cfg, args.seed + 1, tokens=(vplans, vframes), **kw)
     elif args.open_m > 0:
-        geo = load_or_build_geometry("train", args.floors, 4, pool, configs.get("tiny-geo"), cache)
+        geo = load_or_build_geometry("train", args.floors, args.walks, pool, configs.get("tiny-geo"), cache)
         keep = np.exp(np.stack(geo["view_depth"])).max(-1) >= args.open_m  # [floors, walks, frames]
         print(f"frames with a ray reaching {args.open_m} m: {keep.mean():.1%}")
         train = Samples(pool[:-100], cfg, args.seed, keep[:-100])

@@ -70,7 +70,7 @@ def fusion_like(src: Fusion, cfg, seed: int) -> tuple[Fusion, list[str]]:
 
 # what `--train orientation` trains besides the fresh entries: the heads that
 # read the per-cell yaw-bin logits (the position path stays as the bundle has it)
-ORIENTATION = ("heading.", "yaw_refine.", "dir_refine.", "kappa_head.", "kappa_a", "kappa_b")
+ORIENTATION = ("heading.", "yaw_ctx.", "yaw_refine.", "dir_refine.", "kappa_head.", "kappa_a", "kappa_b")
 
 
 def trained(fusion: Fusion, fresh: list[str], which: str) -> list[tuple[str, torch.nn.Parameter]]:
@@ -150,8 +150,9 @@ def main(argv=None):
                          "default: the bundle's own")
     ap.add_argument("--train", choices=("all", "orientation", "fresh"), default="all",
                     help="orientation: only the fresh entries and the heads that read the yaw-bin logits train; "
-                         "fresh: only the fresh entries (either way the position path stays the bundle's, so its "
-                         "heatmap does not change)")
+                         "fresh: only the fresh entries. Either way the rest is frozen in eval mode, so where the "
+                         "fresh entries are orientation-only (e.g. --config tiny-yaw-readout on 0.9.x) the heatmap "
+                         "stays the bundle's")
     add_frozen_stage_options(ap)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -174,6 +175,10 @@ def main(argv=None):
         fusion, fresh = fusion_like(fusion, new_cfg, args.seed)
         cfg, config_name = new_cfg, args.config
         print(f"fusion of {args.config}: {len(fresh)} fresh entries ({', '.join(sorted({k.split('.')[0] for k in fresh}))})")
+    named = trained(fusion, fresh, args.train)
+    if not named:
+        raise SystemExit(f"--train {args.train} leaves nothing to train: the fusion of "
+                         f"{args.config or config_name} has no fresh entries against this bundle")
     stages = Stages(bundle, cfg, None, fusion, args.threads)
 
     t0 = time.time()
@@ -195,7 +200,6 @@ def main(argv=None):
 
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    named = trained(fusion, fresh, args.train)
     print(f"training {sum(p.numel() for _, p in named):,} of {sum(p.numel() for p in fusion.parameters()):,} "
           f"parameters ({args.train})")
     train_mode(fusion, fresh, args.train)

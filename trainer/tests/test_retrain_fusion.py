@@ -69,6 +69,12 @@ def test_the_whole_model_has_the_bundles_encoders_and_aggregator_and_the_new_fus
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in back.state_dict().items())
 
 
+def test_training_only_fresh_entries_where_there_are_none_is_refused_before_any_work(tmp_path):
+    with pytest.raises(SystemExit, match="nothing to train"):
+        main(["--bundle", str(BUNDLE), "--train", "fresh", "--out", str(tmp_path / "run"), "--cache", ""])
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
 def test_a_config_whose_encoders_or_aggregator_differ_is_refused_before_any_work(tmp_path):
     # `tiny` has the attention aggregator, the bundle the pooled one
     with pytest.raises(SystemExit, match="aggregator_kind"):
@@ -157,3 +163,4 @@ def test_the_shipped_bundles_fusion_comes_back_from_its_onnx_file_whole():
         shipped = shipped.get("model", shipped)
         for k in ("kappa_a", "kappa_b"):
             assert torch.allclose(getattr(fusion, k), shipped[f"fusion.{k}"]), k
+        assert fusion.kappa_a > 0  # its kappa grows with the answer's length
