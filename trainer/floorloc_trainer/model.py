@@ -606,8 +606,8 @@ class Fusion(nn.Module):
         self.dir_refine = nn.Conv2d(ych, 2, 1) if cfg.dir_refine else None
         # the concentration logit per cell: a 1x1 conv on the head's features, or (cfg.dir_refine
         # False) a learned map of the length of the cell's direction (how peaked its yaw bins are):
-        # kappa_a * |d| + kappa_b, starting near kappa 0.2 at |d| = 0.05 and 2.5 at 0.5 (0.9.1's bins
-        # on validation frames: median yaw errors 94 and 38 deg there). Two plain parameters, each
+        # kappa_a * |d| + kappa_b, starting near kappa 0.2 at |d| = 0.05 and 2.5 at 0.5 (the readout's
+        # validation frames: median yaw errors 94 and 38 deg there). Two plain parameters, each
         # used by one op, so that the exported graph keeps them as initializers (from_bundle)
         self.kappa_head = nn.Conv2d(ych, 1, 1) if cfg.dir_refine else None
         self.kappa_a = None if cfg.dir_refine else nn.Parameter(torch.tensor([6.0]))
