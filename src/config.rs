@@ -53,14 +53,16 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_WORKERS")]
     pub workers: Option<usize>,
 
-    /// Threads of one pool that runs the model's larger matrix products,
-    /// shared by all workers; 1 (the default) runs them on the worker's own
-    /// thread. More makes a lone stream faster and the server slower under
-    /// load: every worker's frame then competes for the same cores.
-    /// Measured on 2 cores with 2 workers (docs/performance.md): 1 gave p50
-    /// 10.8 ms at concurrency 1 and 213 frames/s at 4; 2 gave 8.2 ms and
-    /// 148 frames/s, and accepted frames' p99 at 10x overload went from
-    /// 2.1x to 2.9x the unloaded p99.
+    /// Threads of one pool for the model's larger matrix products, shared
+    /// by all workers; 1 (the default) runs every stage on its worker's own
+    /// thread. A stage uses the pool only while no other stage runs and only
+    /// if it is large enough to gain (the tiny bundle's two encoders, not its
+    /// fusion stage or aggregator), so a lone stream gets the cores and a
+    /// busy server keeps one frame per core. Measured on 2 cores
+    /// (docs/performance.md, sixteenth round): 2 took a lone stream's p50
+    /// from 7.7-8.5 to 5.7-7.0 ms, with the same frames/s at concurrency 4;
+    /// it leaves the aggregator's cost as it is, so a SEQUENCE frame costs
+    /// a larger share more than a SINGLE one.
     #[arg(long, env = "FLOORLOC_INTRA_OP_THREADS", default_value_t = 1)]
     pub intra_op_threads: usize,
 

@@ -5,6 +5,7 @@
 
 use std::io::Read;
 use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use sha2::{Digest, Sha256};
@@ -21,22 +22,94 @@ struct Stage {
     name: &'static str,
     plan: Plan,
     outputs: Vec<usize>,
-    /// Where the plan's matrix products run: the calling thread, or a
-    /// shared pool (TractEngine::with_intra_op_threads).
-    executor: Executor,
+    /// Multiply-accumulates of one run (tract's cost model of the typed
+    /// graph; None where a dim is symbolic).
+    macs: Option<u64>,
+    /// Where the plan's matrix products run (TractEngine::with_intra_op_threads).
+    threads: Threads,
 }
 
+/// Where a stage's matrix products run.
+#[derive(Clone, Default)]
+enum Threads {
+    /// On the calling thread.
+    #[default]
+    Caller,
+    /// On `pool` (shared by every worker) when no other stage of the engine
+    /// is running, else on the calling thread: a lone frame gets the cores,
+    /// a busy server runs one frame per core. `running` counts the engine's
+    /// stage runs in progress; a stage too small to gain from the pool
+    /// (`pool` None) still counts, so the others know the cores are taken.
+    WhenIdle { pool: Option<Executor>, running: Arc<AtomicUsize> },
+}
+
+/// A stage run in progress, counted while it lives.
+struct Running<'a>(&'a AtomicUsize);
+
+impl Drop for Running<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl Threads {
+    /// The executor for a run starting now, and its count in `running`.
+    fn enter(&self) -> (Executor, Option<Running<'_>>) {
+        match self {
+            Threads::Caller => (Executor::SingleThread, None),
+            Threads::WhenIdle { pool, running } => {
+                let others = running.fetch_add(1, Ordering::AcqRel);
+                let executor = match pool {
+                    Some(pool) if others == 0 => pool.clone(),
+                    _ => Executor::SingleThread,
+                };
+                (executor, Some(Running(running)))
+            }
+        }
+    }
+}
+
+/// A stage of at least this many multiply-accumulates a run uses the
+/// intra-op pool; a smaller one pays more to hand its products out than
+/// the second core saves. Measured on 2 cores (docs/performance.md,
+/// sixteenth round): the tiny image encoder (85 M) and floorplan encoder
+/// (440 M) ran faster on two threads, the tiny fusion stage (30 M) slower.
+const POOL_MIN_MACS: u64 = 50_000_000;
+
 impl Stage {
-    fn new(name: &'static str, plan: Plan, outputs: Vec<usize>) -> Self {
-        Stage { name, plan, outputs, executor: Executor::SingleThread }
+    fn new(name: &'static str, plan: Plan, outputs: Vec<usize>, macs: Option<u64>) -> Self {
+        Stage { name, plan, outputs, macs, threads: Threads::Caller }
+    }
+
+    /// Whether the intra-op pool pays for this stage: large enough, or of
+    /// unknown size (a symbolic dim: the paper-size aggregator).
+    fn wants_pool(&self) -> bool {
+        self.macs.is_none_or(|m| m >= POOL_MIN_MACS)
     }
 
     fn run(&self, inputs: TVec<TValue>) -> Result<Vec<TValue>, EngineError> {
-        let out = multithread_tract_scope(self.executor.clone(), || self.plan.run(inputs));
+        let (executor, running) = self.threads.enter();
+        let out = multithread_tract_scope(executor, || self.plan.run(inputs));
+        drop(running);
         clear_upper_vector_state();
         let out = out.map_err(|e| EngineError::stage(self.name, e))?;
         Ok(self.outputs.iter().map(|i| out[*i].clone()).collect())
     }
+}
+
+/// Multiply-accumulates of one run of a typed graph, by tract's cost model;
+/// None if a count is symbolic.
+fn macs(model: &TypedModel) -> Option<u64> {
+    let mut total = 0u64;
+    for node in model.nodes() {
+        let facts = model.node_input_facts(node.id).ok()?;
+        for (cost, count) in node.op.cost(&facts).ok()? {
+            if matches!(cost, tract_onnx::tract_core::ops::Cost::FMA(_)) {
+                total = total.saturating_add(u64::try_from(count.to_i64().ok()?).ok()?);
+            }
+        }
+    }
+    Some(total)
 }
 
 /// tract's AVX-512 kernels can return with the upper halves of the vector
@@ -189,24 +262,43 @@ impl TractEngine {
         let image = model.input_outlets().map_err(err)?[0];
         model.set_input_outlets(&[image]).map_err(err)?;
         let outputs = positions_typed(name, &model, FUSION_OUTPUTS)?;
+        let count = macs(&model);
         let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
-        let mut stage = Stage::new(name, plan, outputs);
-        stage.executor = self.fusion.executor.clone();
+        let mut stage = Stage::new(name, plan, outputs, count);
+        stage.threads = self.fusion.threads.clone();
         Ok(stage)
     }
 
-    /// Runs the matrix products of every stage on one pool of `threads`
-    /// threads shared by all callers (1: on the calling thread, the
-    /// default). Several workers then share these threads, so it trades
-    /// frames per second at high concurrency for latency at low.
+    /// Gives the stages a pool of `threads` threads for their matrix
+    /// products, shared by every caller (1: none, the default). A stage runs
+    /// on it only when no other stage of this engine is running and it is
+    /// large enough to gain (`POOL_MIN_MACS`); otherwise on the calling
+    /// thread. So a lone stream gets the cores, and a loaded server keeps one
+    /// frame per core instead of making its workers compete for the same ones.
     pub fn with_intra_op_threads(mut self, threads: usize) -> Self {
-        let executor =
-            if threads > 1 { Executor::multithread_with_name(threads, "floorloc-mm") } else { Executor::SingleThread };
+        let pool = (threads > 1).then(|| Executor::multithread_with_name(threads, "floorloc-mm"));
+        let running = Arc::new(AtomicUsize::new(0));
         let aggregator = self.aggregator.iter_mut().flat_map(|a| a.stages_mut());
         for stage in [&mut self.floorplan, &mut self.image, &mut self.fusion].into_iter().chain(aggregator) {
-            stage.executor = executor.clone();
+            stage.threads = match &pool {
+                None => Threads::Caller,
+                Some(pool) => {
+                    Threads::WhenIdle { pool: stage.wants_pool().then(|| pool.clone()), running: running.clone() }
+                }
+            };
         }
         self
+    }
+
+    /// Which stages run on the intra-op pool when idle, and their
+    /// multiply-accumulates a run (for the log and the tests).
+    pub fn pool_stages(&self) -> Vec<(&'static str, Option<u64>, bool)> {
+        let aggregator = self.aggregator.iter().flat_map(|a| a.stages());
+        [&self.floorplan, &self.image, &self.fusion]
+            .into_iter()
+            .chain(aggregator)
+            .map(|s| (s.name, s.macs, matches!(&s.threads, Threads::WhenIdle { pool: Some(_), .. })))
+            .collect()
     }
 }
 
@@ -337,8 +429,10 @@ fn build_stage(
     order_and_type_inputs(name, &mut model, inputs)?;
     let output_outlets = model.output_outlets().map_err(err)?.to_vec();
     let outputs = positions(name, &model, &output_outlets, outputs)?;
-    let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
-    Ok(Stage::new(name, plan, outputs))
+    let typed = model.into_typed().map_err(err)?;
+    let count = macs(&typed);
+    let plan = typed.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
+    Ok(Stage::new(name, plan, outputs, count))
 }
 
 /// One plan per frame count while the plans' copies of the aggregator file
@@ -398,6 +492,13 @@ impl Aggregator {
             AggregatorPlans::PerCount(plans) => &plans[frames - 1],
             AggregatorPlans::Symbolic(plan) => plan,
         })
+    }
+
+    fn stages(&self) -> &[Stage] {
+        match &self.plans {
+            AggregatorPlans::PerCount(plans) => plans,
+            AggregatorPlans::Symbolic(plan) => std::slice::from_ref(plan),
+        }
     }
 
     fn stages_mut(&mut self) -> &mut [Stage] {
@@ -553,5 +654,48 @@ mod tests {
             assert!(d < 1e-4, "{frames} frames: max abs diff {d}");
         }
         assert!(symbolic.plan(m + 1).is_err() && per_count.plan(0).is_err());
+    }
+
+    /// The pool goes to the stages large enough to gain from it (by tract's
+    /// count of their multiply-accumulates), and to none without threads.
+    #[test]
+    fn the_pool_serves_the_large_stages() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny");
+        let engine = TractEngine::load(&dir).unwrap();
+        let image = engine.pool_stages().into_iter().find(|s| s.0 == "image_encoder").unwrap();
+        // the tiny image encoder: 0.17 GFLOP (scripts/onnx_flops.py), 85 M multiply-accumulates
+        let m = image.1.unwrap();
+        assert!((70_000_000..100_000_000).contains(&m), "image encoder: {m} multiply-accumulates");
+        assert!(engine.pool_stages().iter().all(|s| !s.2));
+        let pooled: Vec<(&str, bool)> =
+            engine.with_intra_op_threads(2).pool_stages().into_iter().map(|s| (s.0, s.2)).collect();
+        for (name, on) in &pooled {
+            let want = matches!(*name, "floorplan_encoder" | "image_encoder");
+            assert_eq!(*on, want, "{name}: {pooled:?}");
+        }
+    }
+
+    /// A stage run counts as running while it lasts; only a run that starts
+    /// alone gets the pool.
+    #[test]
+    fn only_a_lone_run_gets_the_pool() {
+        let running = Arc::new(AtomicUsize::new(0));
+        let pool = Executor::multithread(2);
+        let big = Threads::WhenIdle { pool: Some(pool), running: running.clone() };
+        let small = Threads::WhenIdle { pool: None, running: running.clone() };
+        let is_pool = |e: &Executor| !matches!(e, Executor::SingleThread);
+        {
+            let (e, _r) = big.enter();
+            assert!(is_pool(&e));
+            assert_eq!(running.load(Ordering::Acquire), 1);
+            let (e2, _r2) = big.enter();
+            assert!(!is_pool(&e2), "a second run at the same time stays on its caller");
+        }
+        assert_eq!(running.load(Ordering::Acquire), 0);
+        let (e, _r) = small.enter();
+        assert!(!is_pool(&e));
+        let (e2, _r2) = big.enter();
+        assert!(!is_pool(&e2), "a small stage running takes a core too");
+        assert!(matches!(Threads::Caller.enter(), (Executor::SingleThread, None)));
     }
 }

@@ -603,6 +603,9 @@ class Fusion(nn.Module):
         self.yaw_refine = nn.Conv2d(ych, k, 1)
         self.heading = HeadingHead(cfg) if cfg.heading_channels else None
         self.sharpen = cfg.orientation_sharpen
+        # training only (train --yaw-keeps-position): the yaw's losses do not move the
+        # position distribution that weights the cells' directions; the function is the same
+        self.detach_orientation_weights = False
         self.dir_refine = nn.Conv2d(ych, 2, 1) if cfg.dir_refine else None
         # the concentration logit per cell: a 1x1 conv on the head's features, or (cfg.dir_refine
         # False) a learned map of the length of the cell's direction (how peaked its yaw bins are):
@@ -754,6 +757,8 @@ class Fusion(nn.Module):
         # per-cell orientation weights: softmax over cells of the cell logits (the position
         # distribution), sharpened towards the peak's cell by cfg.orientation_sharpen
         wl = cell.reshape(n, g * g)
+        if self.detach_orientation_weights:
+            wl = wl.detach()
         w = softmax(wl if self.sharpen == 1.0 else wl * self.sharpen, dim=1)[:, :, None]  # [n, g*g, 1]
         yx = x if self.yaw_ctx is None else torch.cat([x, self.yaw_ctx(x)], dim=1)
         yaw_logits = scores + self.yaw_refine(yx)

@@ -256,6 +256,10 @@ def main(argv=None):
                          "first (floorloc_trainer.plan_rooms), 0 = none")
     ap.add_argument("--cache", default=".cache", help="folder for generated data pools ('' = none)")
     ap.add_argument("--resume", help="checkpoint to resume from")
+    ap.add_argument("--yaw-keeps-position", action="store_true",
+                    help="the yaw's losses reach the cells' directions but not the position distribution that "
+                         "weights them (the answer's function is unchanged; see trainer/README.md, \"More floors, "
+                         "the yaw kept off the position\")")
     ap.add_argument("--init-bundle", help="start from a bundle's weights (from_bundle.model_from_bundle; its "
                                           "configuration replaces --config, its folded BatchNorms stay frozen)")
     ap.add_argument("--walls", help="tiny-walls: a trained wall net (floorloc_trainer.walls) instead of "
@@ -306,6 +310,7 @@ def main(argv=None):
             raise SystemExit("--plan-pretrain trains a new floorplan encoder; --init-bundle starts from one")
     else:
         model = SLoFT(cfg).to(device)
+    model.fusion.detach_orientation_weights = args.yaw_keeps_position
     if cfg.plan_walls:
         model.floorplan_encoder.walls.requires_grad_(False)  # trained on its own, first (prepare_walls)
     named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]

@@ -164,3 +164,26 @@ def test_the_shipped_bundles_fusion_comes_back_from_its_onnx_file_whole():
         for k in ("kappa_a", "kappa_b"):
             assert torch.allclose(getattr(fusion, k), shipped[f"fusion.{k}"]), k
         assert fusion.kappa_a > 0  # its kappa grows with the answer's length
+
+
+def test_with_the_yaw_kept_off_the_position_the_answer_is_the_same_and_its_gradient_skips_the_cells():
+    """train --yaw-keeps-position: the cells' weights in the yaw readout are
+    detached, so the yaw's losses reach the bins and not the position
+    distribution; what the stage answers does not change."""
+    torch.manual_seed(3)
+    fusion = Fusion(config.tiny_yaw_readout()).eval()
+    torch.nn.init.normal_(fusion.cell_refine.weight, std=0.5)  # cell logits that depend on cell_refine
+    g = torch.Generator().manual_seed(2)
+    img, plan = torch.randn(2, 256, 96, generator=g), torch.randn(2, 2304, 96, generator=g)
+    grads, answers = {}, {}
+    for keep in (False, True):
+        fusion.zero_grad()
+        fusion.detach_orientation_weights = keep
+        heat, orient, kappa = fusion(img, plan)
+        (orient[:, 0].sum() + kappa.sum()).backward()  # a yaw term
+        grad = fusion.cell_refine.weight.grad  # None: nothing reached it
+        grads[keep] = 0.0 if grad is None else grad.abs().max().item()
+        answers[keep] = (heat.detach(), orient.detach(), kappa.detach())
+    assert all(torch.equal(a, b) for a, b in zip(answers[False], answers[True]))
+    assert grads[False] > 0 and grads[True] == 0
+    assert fusion.yaw_refine.weight.grad.abs().max() > 0  # the bins still learn from it
