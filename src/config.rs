@@ -72,7 +72,10 @@ pub struct Config {
     /// (docs/performance.md, tenth round): fusion 7.8 ms against 11.4 ms a
     /// frame, for ~170 ms more per PutFloorplan and ~2.8 MiB more per cached
     /// floorplan (estimated as the fusion file plus the tokens, counted against
-    /// --cache-mib). `false`: one plan for all.
+    /// --cache-mib). Only for a fusion file of at most 16 MiB: with the paper
+    /// size's (112 MB) a folded plan ran no faster and counted 116 MB a
+    /// floorplan, so its floorplans share one plan either way. `false`: one
+    /// plan for all.
     #[arg(long, env = "FLOORLOC_FOLD_FLOORPLANS", default_value_t = true, action = clap::ArgAction::Set)]
     pub fold_floorplans: bool,
 

@@ -184,6 +184,11 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     let engine =
         loaded.await.map_err(|_| ServeError::Io(std::io::Error::other("the model-loading thread panicked")))??;
     tracing::info!(model = %crate::engine::Engine::spec(&engine).id, load_secs = started.elapsed().as_secs_f64(), "model loaded");
+    if fold && !engine.folds_floorplans() {
+        tracing::info!(
+            "the fusion file is too large for a folded plan per floorplan to pay; one fusion plan serves all"
+        );
+    }
     if threads > 1 {
         let pooled: Vec<&str> = engine.pool_stages().into_iter().filter(|s| s.2).map(|s| s.0).collect();
         tracing::info!(intra_op_threads = threads, stages = ?pooled, "these stages use the intra-op pool when no other runs");

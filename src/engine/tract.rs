@@ -150,6 +150,20 @@ pub struct TractEngine {
     id: u64,
 }
 
+/// A floorplan gets its own folded fusion plan only while the fusion file is
+/// at most this large. Each folded plan holds its own packed copy of the
+/// weights: the tiny bundle's (2 MB) costs ~2.8 MiB a floorplan and saves
+/// 20-32 % of every frame's fusion stage; the paper size's (112 MB) ran no
+/// faster (65-72 ms a frame against 65-71 for the shared plan) and counted
+/// 116 MB a floorplan against the cache (docs/performance.md, sixteenth round).
+const FOLD_MAX_FUSION_BYTES: usize = 16 << 20;
+
+/// Whether folding floorplans into their own fusion plans pays for a fusion
+/// file of this size.
+fn folding_pays(fusion_bytes: usize) -> bool {
+    fusion_bytes <= FOLD_MAX_FUSION_BYTES
+}
+
 /// A fusion plan with one floorplan's tokens folded in as constants: tract
 /// computes what depends on the plan alone once, when it optimises, and
 /// packs the tokens for its matrix products once, instead of on every frame
@@ -198,28 +212,24 @@ impl TractEngine {
         let fusion_inputs = [("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, cf])];
         let parsed = load_model("fusion", &fusion_path)?;
         let fusion = build_stage("fusion", parsed.clone(), &dims(&fusion_inputs), FUSION_OUTPUTS)?;
-        let fusion_typed = typed_stage("fusion", parsed, &dims(&fusion_inputs))?;
         let fusion_bytes = std::fs::metadata(&fusion_path).map_or(0, |m| m.len() as usize);
+        let fusion_typed = if folding_pays(fusion_bytes) {
+            Some(Arc::new(typed_stage("fusion", parsed, &dims(&fusion_inputs))?))
+        } else {
+            None
+        };
         let aggregator = match &stages.sequence_aggregator {
             None => None,
             Some(f) => Some(Aggregator::load(&file(f), spec.max_frames, ki, c)?),
         };
         static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
         let id = NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        Ok(TractEngine {
-            spec,
-            floorplan,
-            image,
-            aggregator,
-            fusion,
-            fusion_typed: Some(Arc::new(fusion_typed)),
-            fusion_bytes,
-            id,
-        })
+        Ok(TractEngine { spec, floorplan, image, aggregator, fusion, fusion_typed, fusion_bytes, id })
     }
 
     /// Whether each floorplan gets its own fusion plan with its tokens folded
-    /// in (on by default): frames then skip the plan-only work and the
+    /// in (on by default where the fusion file is small enough to pay,
+    /// `FOLD_MAX_FUSION_BYTES`): frames then skip the plan-only work and the
     /// packing of the plan's tokens, at about 100-200 ms more per
     /// PutFloorplan and the plan's own copy of the fusion weights per cached
     /// floorplan. Off: one fusion plan for every floorplan.
@@ -288,6 +298,11 @@ impl TractEngine {
             };
         }
         self
+    }
+
+    /// Whether registered floorplans get their own folded fusion plans.
+    pub fn folds_floorplans(&self) -> bool {
+        self.fusion_typed.is_some()
     }
 
     /// Which stages run on the intra-op pool when idle, and their
@@ -673,6 +688,18 @@ mod tests {
             let want = matches!(*name, "floorplan_encoder" | "image_encoder");
             assert_eq!(*on, want, "{name}: {pooled:?}");
         }
+    }
+
+    /// The tiny bundle's floorplans are folded into their own fusion plans,
+    /// a paper-size fusion file's are not.
+    #[test]
+    fn folding_is_kept_for_small_fusion_files() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny");
+        let engine = TractEngine::load(&dir).unwrap();
+        assert!(engine.folds_floorplans() && engine.fusion_bytes < 4 << 20);
+        assert!(!engine.with_folded_floorplans(false).folds_floorplans());
+        // the paper-size export's fusion.onnx: 111.7 MB
+        assert!(!folding_pays(111_700_000) && folding_pays(2_000_000));
     }
 
     /// A stage run counts as running while it lasts; only a run that starts
