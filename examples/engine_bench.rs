@@ -10,7 +10,8 @@
 //! input stops it. STAGE is floorplan_encoder, image_encoder,
 //! sequence_aggregator (max_frames frames; `sequence_aggregator@N` for N
 //! frames), fusion (the floorplan's tokens folded into its own plan, as the
-//! server runs it), fusion_shared (one plan for every floorplan), fold (folding a
+//! server runs it, where the fusion file is small enough to fold: `ready`'s
+//! `folds_floorplans`), fusion_shared (one plan for every floorplan), fold (folding a
 //! floorplan's tokens into its own fusion plan, which the server's encode_floorplan
 //! does after the stage; floorplan_encoder times the stage alone), or postprocess (the
 //! server's post-processing of the fusion stage's answer on these inputs).
@@ -123,6 +124,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "model": spec.id,
         "load_s": load_s,
         "max_frames": spec.max_frames,
+        // false for a fusion file too large to fold (then `fusion` and `fold` run the shared plan)
+        "folds_floorplans": engine.folds_floorplans(),
+        "intra_op_pool": engine.pool_stages().iter().filter(|s| s.2).map(|s| s.0).collect::<Vec<_>>(),
     });
     writeln!(out, "{ready}")?;
     out.flush()?;

@@ -8,7 +8,7 @@ only one of them computes at any moment. Reported per stage: the median
 milliseconds of each, the tract/onnxruntime ratio, the achieved GFLOP/s
 (MatMul/Gemm/Conv FLOPs from scripts/onnx_flops.py) and its fraction of
 this machine's fp32 peak, both the nominal one (cores x GHz x 64 flop/cycle:
-two AVX-512 FMA units) and a measured practical ceiling (a large numpy
+two AVX-512 FMA units; 32 with AVX2) and a measured practical ceiling (a large numpy
 matmul on as many threads).
 
     scripts/bench-engine.sh models/sloft-tiny
@@ -42,6 +42,13 @@ def cpu_ghz() -> float:
         return float(m.group(1))
     m = re.search(r"cpu MHz\s*:\s*([\d.]+)", text)
     return float(m.group(1)) / 1000.0 if m else float("nan")
+
+
+def flop_per_cycle() -> int:
+    """fp32 flop per cycle and core: two FMA units of 16 lanes with AVX-512,
+    of 8 with AVX2 (an AMD Zen 3, say)."""
+    flags = re.search(r"^flags\s*:(.*)$", Path("/proc/cpuinfo").read_text(), re.M)
+    return 64 if flags and " avx512f" in flags.group(1) else 32
 
 
 _PEAK_CODE = """
@@ -152,9 +159,10 @@ def main() -> int:
         r = onnx_flops.count(str(bundle / manifest["stages"][s]["file"]), {"batch": 1, "frames": frames})
         flops[s] = r["total"]
     ghz = cpu_ghz()
-    nominal = {t: t * ghz * 64 for t in {args.threads, 2}}
+    fpc = flop_per_cycle()
+    nominal = {t: t * ghz * fpc for t in {args.threads, 2}}
     practical = {t: measured_peak(t) for t in sorted({args.threads, 2})}
-    print(f"peak fp32: nominal {ghz:.2f} GHz x 64 flop/cycle = {nominal[args.threads]:.0f} GFLOP/s on "
+    print(f"peak fp32: nominal {ghz:.2f} GHz x {fpc} flop/cycle = {nominal[args.threads]:.0f} GFLOP/s on "
           f"{args.threads} core(s); measured numpy matmul {', '.join(f'{v:.0f} ({t} thr)' for t, v in practical.items())}",
           flush=True)
 

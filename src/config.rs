@@ -60,9 +60,9 @@ pub struct Config {
     /// fusion stage or aggregator), so a lone stream gets the cores and a
     /// busy server keeps one frame per core. Measured on 2 cores
     /// (docs/performance.md, sixteenth round): 2 took a lone stream's p50
-    /// from 7.7-8.5 to 5.7-7.0 ms, with the same frames/s at concurrency 4;
-    /// it leaves the aggregator's cost as it is, so a SEQUENCE frame costs
-    /// a larger share more than a SINGLE one.
+    /// from 7.7-8.5 to 5.7-7.0 ms, with the same frames/s at concurrency 4.
+    /// The aggregator does not use it, so the SEQUENCE / SINGLE ratio rises
+    /// (1.37 against 1.09-1.21 in 300-frame runs).
     #[arg(long, env = "FLOORLOC_INTRA_OP_THREADS", default_value_t = 1)]
     pub intra_op_threads: usize,
 
@@ -70,7 +70,8 @@ pub struct Config {
     /// folded in: tract then packs them once instead of on every frame and
     /// computes the plan-only part once. Measured on the tiny bundle
     /// (docs/performance.md, tenth round): fusion 7.8 ms against 11.4 ms a
-    /// frame, for ~170 ms more per PutFloorplan and ~2.8 MiB more per cached
+    /// frame, for ~170 ms more per PutFloorplan there (~50 ms on the AMD EPYC
+    /// host of the sixteenth round) and ~2.8 MiB more per cached
     /// floorplan (estimated as the fusion file plus the tokens, counted against
     /// --cache-mib). Only for a fusion file of at most 16 MiB: with the paper
     /// size's (112 MB) a folded plan ran no faster and counted 116 MB a

@@ -190,8 +190,13 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
         );
     }
     if threads > 1 {
-        let pooled: Vec<&str> = engine.pool_stages().into_iter().filter(|s| s.2).map(|s| s.0).collect();
-        tracing::info!(intra_op_threads = threads, stages = ?pooled, "these stages use the intra-op pool when no other runs");
+        let stages = engine.pool_stages();
+        let pooled: Vec<&str> = stages.iter().filter(|s| s.2).map(|s| s.0).collect();
+        let sizes: Vec<String> = stages
+            .iter()
+            .map(|s| format!("{}: {}", s.0, s.1.map_or("unknown".into(), |m| format!("{m} MACs"))))
+            .collect();
+        tracing::info!(intra_op_threads = threads, stages = ?pooled, sizes = ?sizes, "these stages use the intra-op pool when no other runs");
     }
     let app = App::new(&config, Arc::new(engine), Arc::new(Metrics::new()))?;
     if config.demo {

@@ -245,6 +245,11 @@ fn a_floorplan_folded_into_its_own_fusion_plan_answers_as_the_shared_plan() {
         assert!(d < 1e-4, "frame {i}: heatmap {d}");
         assert!(max_abs_diff(&a.orientation, &b.orientation) < 1e-5 && (a.kappa_raw - b.kappa_raw).abs() < 1e-5);
     }
-    assert!(for_folded.bytes() > floats, "the folded plan is not counted: {}", for_folded.bytes());
+    if folded.folds_floorplans() {
+        assert!(for_folded.bytes() > floats, "the folded plan is not counted: {}", for_folded.bytes());
+    } else {
+        // a bundle whose fusion file is too large to fold (FLOORLOC_PARITY_BUNDLE at paper size)
+        assert_eq!(for_folded.bytes(), floats);
+    }
     assert_eq!(for_shared.bytes(), floats, "folding off: only the floats");
 }

@@ -37,9 +37,11 @@ enum Threads {
     Caller,
     /// On `pool` (shared by every worker) when no other stage of the engine
     /// is running, else on the calling thread: a lone frame gets the cores,
-    /// a busy server runs one frame per core. `running` counts the engine's
-    /// stage runs in progress; a stage too small to gain from the pool
-    /// (`pool` None) still counts, so the others know the cores are taken.
+    /// a busy server runs each frame on its own worker's thread. `running`
+    /// counts the engine's stage runs in progress; a stage too small to gain
+    /// from the pool (`pool` None) still counts, so the others know the cores
+    /// are taken. Decode and post-processing are not counted, so they can
+    /// overlap a pooled stage for a moment (three threads on two cores).
     WhenIdle { pool: Option<Executor>, running: Arc<AtomicUsize> },
 }
 
@@ -98,14 +100,16 @@ impl Stage {
 }
 
 /// Multiply-accumulates of one run of a typed graph, by tract's cost model;
-/// None if a count is symbolic.
+/// None if a count is symbolic (a node whose cost tract cannot tell counts
+/// as none).
 fn macs(model: &TypedModel) -> Option<u64> {
     let mut total = 0u64;
     for node in model.nodes() {
-        let facts = model.node_input_facts(node.id).ok()?;
-        for (cost, count) in node.op.cost(&facts).ok()? {
+        let Ok(facts) = model.node_input_facts(node.id) else { continue };
+        let Ok(costs) = node.op.cost(&facts) else { continue };
+        for (cost, count) in costs {
             if matches!(cost, tract_onnx::tract_core::ops::Cost::FMA(_)) {
-                total = total.saturating_add(u64::try_from(count.to_i64().ok()?).ok()?);
+                total = total.saturating_add(u64::try_from(count.to_i64().ok()?).unwrap_or(0));
             }
         }
     }
@@ -230,7 +234,7 @@ impl TractEngine {
     /// Whether each floorplan gets its own fusion plan with its tokens folded
     /// in (on by default where the fusion file is small enough to pay,
     /// `FOLD_MAX_FUSION_BYTES`): frames then skip the plan-only work and the
-    /// packing of the plan's tokens, at about 100-200 ms more per
+    /// packing of the plan's tokens, at about 50-200 ms more per
     /// PutFloorplan and the plan's own copy of the fusion weights per cached
     /// floorplan. Off: one fusion plan for every floorplan.
     pub fn with_folded_floorplans(mut self, on: bool) -> Self {
@@ -272,9 +276,9 @@ impl TractEngine {
         let image = model.input_outlets().map_err(err)?[0];
         model.set_input_outlets(&[image]).map_err(err)?;
         let outputs = positions_typed(name, &model, FUSION_OUTPUTS)?;
-        let count = macs(&model);
         let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
-        let mut stage = Stage::new(name, plan, outputs, count);
+        // the shared fusion stage's size and threads: the fold removes work, it adds none
+        let mut stage = Stage::new(name, plan, outputs, self.fusion.macs);
         stage.threads = self.fusion.threads.clone();
         Ok(stage)
     }
@@ -688,6 +692,17 @@ mod tests {
             let want = matches!(*name, "floorplan_encoder" | "image_encoder");
             assert_eq!(*on, want, "{name}: {pooled:?}");
         }
+        // a run that fails (an input of the wrong shape) leaves the count of runs as it was
+        let engine = TractEngine::load(&dir).unwrap().with_intra_op_threads(2);
+        let bad = tensor("image_encoder", &[1, 3, 8, 8], &[0.0; 192]).unwrap();
+        assert!(engine.image.run(tvec![bad]).is_err());
+        let Threads::WhenIdle { running, .. } = &engine.image.threads else { panic!("no pool") };
+        assert_eq!(running.load(Ordering::Acquire), 0);
+        // a stage of unknown size (a symbolic frame count) gets the pool
+        let spec = Manifest::load(&dir).unwrap().spec(&dir).unwrap();
+        let path = dir.join("sequence_aggregator.onnx");
+        let symbolic = Aggregator::load_with(&path, spec.max_frames, spec.image_tokens, spec.dim, 0).unwrap();
+        assert!(symbolic.stages()[0].macs.is_none() && symbolic.stages()[0].wants_pool());
     }
 
     /// The tiny bundle's floorplans are folded into their own fusion plans,

@@ -603,8 +603,9 @@ class Fusion(nn.Module):
         self.yaw_refine = nn.Conv2d(ych, k, 1)
         self.heading = HeadingHead(cfg) if cfg.heading_channels else None
         self.sharpen = cfg.orientation_sharpen
-        # training only (train --yaw-keeps-position): the yaw's losses do not move the
-        # position distribution that weights the cells' directions; the function is the same
+        # training only (train --yaw-keeps-position): the yaw's losses do not reweight the
+        # cells whose directions the answer averages (they still reach the shared trunk);
+        # the function is the same
         self.detach_orientation_weights = False
         self.dir_refine = nn.Conv2d(ych, 2, 1) if cfg.dir_refine else None
         # the concentration logit per cell: a 1x1 conv on the head's features, or (cfg.dir_refine

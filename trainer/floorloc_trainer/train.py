@@ -257,9 +257,9 @@ def main(argv=None):
     ap.add_argument("--cache", default=".cache", help="folder for generated data pools ('' = none)")
     ap.add_argument("--resume", help="checkpoint to resume from")
     ap.add_argument("--yaw-keeps-position", action="store_true",
-                    help="the yaw's losses reach the cells' directions but not the position distribution that "
-                         "weights them (the answer's function is unchanged; see trainer/README.md, \"More floors, "
-                         "the yaw kept off the position\")")
+                    help="the yaw's losses reach the cells' directions but do not reweight the cells "
+                         "(the weights are detached; the answer's function is unchanged; trainer/README.md, "
+                         "\"A third round on more floors, from 0.10.0\")")
     ap.add_argument("--init-bundle", help="start from a bundle's weights (from_bundle.model_from_bundle; its "
                                           "configuration replaces --config, its folded BatchNorms stay frozen)")
     ap.add_argument("--walls", help="tiny-walls: a trained wall net (floorloc_trainer.walls) instead of "
