@@ -126,7 +126,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "max_frames": spec.max_frames,
         // false for a fusion file too large to fold (then `fusion` and `fold` run the shared plan)
         "folds_floorplans": engine.folds_floorplans(),
-        "intra_op_pool": engine.pool_stages().iter().filter(|s| s.2).map(|s| s.0).collect::<Vec<_>>(),
+        "intra_op_pool": engine.pooled_stage_names(),
     });
     writeln!(out, "{ready}")?;
     out.flush()?;

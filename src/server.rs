@@ -190,12 +190,12 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
         );
     }
     if threads > 1 {
-        let stages = engine.pool_stages();
-        let pooled: Vec<&str> = stages.iter().filter(|s| s.2).map(|s| s.0).collect();
-        let sizes: Vec<String> = stages
+        let sizes: Vec<String> = engine
+            .pool_stages()
             .iter()
-            .map(|s| format!("{}: {}", s.0, s.1.map_or("unknown".into(), |m| format!("{m} MACs"))))
+            .map(|s| format!("{}: {}", s.name, s.macs.map_or("unknown".into(), |m| format!("{m} MACs"))))
             .collect();
+        let pooled = engine.pooled_stage_names();
         tracing::info!(intra_op_threads = threads, stages = ?pooled, sizes = ?sizes, "these stages use the intra-op pool when no other runs");
     }
     let app = App::new(&config, Arc::new(engine), Arc::new(Metrics::new()))?;

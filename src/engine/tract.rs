@@ -99,6 +99,16 @@ impl Stage {
     }
 }
 
+/// A stage as `TractEngine::pool_stages` reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PoolStage {
+    pub name: &'static str,
+    /// Multiply-accumulates of one run; None where a dim is symbolic.
+    pub macs: Option<u64>,
+    /// Runs on the intra-op pool when no other stage runs.
+    pub pooled: bool,
+}
+
 /// Multiply-accumulates of one run of a typed graph, by tract's cost model;
 /// None if a count is symbolic (a node whose cost tract cannot tell counts
 /// as none).
@@ -309,15 +319,24 @@ impl TractEngine {
         self.fusion_typed.is_some()
     }
 
-    /// Which stages run on the intra-op pool when idle, and their
-    /// multiply-accumulates a run (for the log and the tests).
-    pub fn pool_stages(&self) -> Vec<(&'static str, Option<u64>, bool)> {
+    /// Each stage's size and whether it runs on the intra-op pool when idle
+    /// (for the log, the benchmark and the tests).
+    pub fn pool_stages(&self) -> Vec<PoolStage> {
         let aggregator = self.aggregator.iter().flat_map(|a| a.stages());
         [&self.floorplan, &self.image, &self.fusion]
             .into_iter()
             .chain(aggregator)
-            .map(|s| (s.name, s.macs, matches!(&s.threads, Threads::WhenIdle { pool: Some(_), .. })))
+            .map(|s| PoolStage {
+                name: s.name,
+                macs: s.macs,
+                pooled: matches!(&s.threads, Threads::WhenIdle { pool: Some(_), .. }),
+            })
             .collect()
+    }
+
+    /// The names of the stages that run on the intra-op pool when idle.
+    pub fn pooled_stage_names(&self) -> Vec<&'static str> {
+        self.pool_stages().into_iter().filter(|s| s.pooled).map(|s| s.name).collect()
     }
 }
 
@@ -681,13 +700,13 @@ mod tests {
     fn the_pool_serves_the_large_stages() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny");
         let engine = TractEngine::load(&dir).unwrap();
-        let image = engine.pool_stages().into_iter().find(|s| s.0 == "image_encoder").unwrap();
+        let image = engine.pool_stages().into_iter().find(|s| s.name == "image_encoder").unwrap();
         // the tiny image encoder: 0.17 GFLOP (scripts/onnx_flops.py), 85 M multiply-accumulates
-        let m = image.1.unwrap();
+        let m = image.macs.unwrap();
         assert!((70_000_000..100_000_000).contains(&m), "image encoder: {m} multiply-accumulates");
-        assert!(engine.pool_stages().iter().all(|s| !s.2));
+        assert!(engine.pooled_stage_names().is_empty());
         let pooled: Vec<(&str, bool)> =
-            engine.with_intra_op_threads(2).pool_stages().into_iter().map(|s| (s.0, s.2)).collect();
+            engine.with_intra_op_threads(2).pool_stages().into_iter().map(|s| (s.name, s.pooled)).collect();
         for (name, on) in &pooled {
             let want = matches!(*name, "floorplan_encoder" | "image_encoder");
             assert_eq!(*on, want, "{name}: {pooled:?}");
