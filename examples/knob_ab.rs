@@ -20,6 +20,7 @@ mod common;
 use common::{load_typed, median, noise, parse_shapes};
 
 fn main() -> TractResult<()> {
+    common::tune_heap();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let (mut rounds, mut reps) = (8usize, 30usize);
     let mut knobs: Vec<(String, String)> = Vec::new();

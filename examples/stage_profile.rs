@@ -27,6 +27,7 @@ mod common;
 use common::{load_typed, median, noise, parse_shapes};
 
 fn main() -> TractResult<()> {
+    common::tune_heap();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut reps = 20usize;
     let mut top = 25usize;

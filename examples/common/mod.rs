@@ -15,6 +15,29 @@ pub fn noise(n: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
+/// The stepwise runs of the two stage tools allocate every node's output
+/// afresh, and with glibc malloc's default thresholds those blocks (100-800
+/// KB) were mapped and faulted in again on each run: the tiny image
+/// encoder's per-node profile showed a 0.28 ms Pad and a 3.8-4.0 ms run
+/// against the engine's 3.3-3.4 ms (`engine_bench`, which a plain run does
+/// not slow so; the server's stages were the same either way). Keeping up to
+/// 256 MiB of freed heap and serving blocks up to 32 MiB from it makes the
+/// profile match a plain run (3.44-3.47 ms). `FLOORLOC_HEAP_RETAIN_MIB=0`
+/// leaves malloc's defaults.
+#[allow(dead_code)]
+pub fn tune_heap() {
+    let mib: usize = std::env::var("FLOORLOC_HEAP_RETAIN_MIB").ok().and_then(|v| v.parse().ok()).unwrap_or(256);
+    if mib == 0 {
+        return;
+    }
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only stores the values under malloc's own lock.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, (32 << 20).min(mib << 20) as libc::c_int);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, (mib << 20).min(i32::MAX as usize) as libc::c_int);
+    }
+}
+
 // The two stage tools (stage_profile, knob_ab) load one stage file alike;
 // engine_bench goes through floorloc's engine and uses none of what follows.
 
