@@ -3,7 +3,6 @@
 //! greedy suppression (ambiguity and top-k), yaw and its spread, and an
 //! optional downsampled, quantized picture of the distribution.
 
-use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 use super::preprocess::Geometry;
@@ -97,12 +96,47 @@ pub fn postprocess(
     params: &PostParams,
     options: &Options,
 ) -> Estimate {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2.
+        return unsafe { postprocess_avx2(out, spec, plan, pixels_per_meter, params, options) };
+    }
+    postprocess_with(out, spec, plan, pixels_per_meter, params, options)
+}
+
+/// The same code compiled for AVX2: the release build targets baseline
+/// x86-64, whose SSE2 loops are half as wide. Both give the same floats
+/// (Rust never fuses a multiply and an add on its own).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn postprocess_avx2(
+    out: &FusionOutput,
+    spec: &ModelSpec,
+    plan: &Geometry,
+    pixels_per_meter: f64,
+    params: &PostParams,
+    options: &Options,
+) -> Estimate {
+    postprocess_with(out, spec, plan, pixels_per_meter, params, options)
+}
+
+// Everything below is inlined into the two entry points above.
+#[inline(always)]
+fn postprocess_with(
+    out: &FusionOutput,
+    spec: &ModelSpec,
+    plan: &Geometry,
+    pixels_per_meter: f64,
+    params: &PostParams,
+    options: &Options,
+) -> Estimate {
     let grid = Grid::new(spec, plan, out.heatmap_size);
     let probs = softmax_valid(&out.heatmap, &grid);
     // Heatmap cells -> meters.
     let cell_m = grid.cell_px / grid.scale / pixels_per_meter;
     let suppression_cells = (params.suppression_radius_m / cell_m).max(2.0);
-    let peaks = distinct_peaks(&probs, &grid, suppression_cells, options.top_k.max(2));
+    let top = lane_max(&probs);
+    let peaks = distinct_peaks(&probs, &grid, suppression_cells, options.top_k.max(2), top);
     let (peak, peak_mass) = peaks.first().copied().unwrap_or((0, 0.0));
     let second_peak_ratio = match peaks.get(1) {
         Some((_, m)) if peak_mass > 0.0 => (m / peak_mass).min(1.0),
@@ -144,6 +178,7 @@ pub fn yaw_degrees(cos: f64, sin: f64) -> f64 {
 }
 
 /// Probabilities over the full grid; padding cells get exactly 0.
+#[inline(always)]
 fn softmax_valid(logits: &[f32], grid: &Grid) -> Vec<f32> {
     let mut probs = vec![0.0f32; logits.len()];
     let rows = || (0..grid.valid_rows).map(|r| r * grid.size..r * grid.size + grid.valid_cols);
@@ -167,6 +202,7 @@ fn softmax_valid(logits: &[f32], grid: &Grid) -> Vec<f32> {
 
 /// Largest non-NaN value; eight independent lanes so that it vectorises
 /// (a single running maximum is a dependency chain the compiler keeps scalar).
+#[inline(always)]
 fn lane_max(v: &[f32]) -> f32 {
     let mut lanes = [f32::NEG_INFINITY; 8];
     let chunks = v.chunks_exact(8);
@@ -180,6 +216,7 @@ fn lane_max(v: &[f32]) -> f32 {
 }
 
 /// Sum in eight lanes (vectorises; f32 addition order is otherwise fixed).
+#[inline(always)]
 fn lane_sum(v: &[f32]) -> f32 {
     let mut lanes = [0.0f32; 8];
     let chunks = v.chunks_exact(8);
@@ -203,7 +240,8 @@ fn exp_neg(x: f32) -> f32 {
     // round to nearest without libm: adding 1.5 * 2^23 pushes the fraction out
     const ROUND: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 0.0);
-    let k = (x * LOG2_E + ROUND) - ROUND;
+    let shifted = x * LOG2_E + ROUND;
+    let k = shifted - ROUND;
     let r = x - k * LN2_HI - k * LN2_LO;
     let mut p = 1.987_569_2e-4_f32;
     p = p * r + 1.398_199_9e-3;
@@ -212,43 +250,59 @@ fn exp_neg(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 0.5;
     let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((k as i32 + 127) as u32) << 23)
+    // 2^k from k's integer value, which sits in the low bits of `shifted`
+    // (no float-to-int conversion, so the loop stays in vector registers)
+    let biased = shifted.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127);
+    e * f32::from_bits(biased << 23)
 }
 
-/// Cells at least as likely as each of their (in-grid) 8 neighbours, by a
-/// separable 3x3 max filter: the three-way maximum along each row, then
-/// across three consecutive rows (probabilities are finite, so plain
-/// comparisons do).
-fn local_maxima(probs: &[f32], grid: &Grid) -> Vec<usize> {
+/// Cells at least as likely as each of their (in-grid) 8 neighbours and at
+/// least `floor`, by a separable 3x3 max filter: the three-way maximum along
+/// each row, then across three consecutive rows (probabilities are finite,
+/// so plain comparisons do). Each pass is a loop over equal slices without
+/// bounds checks, so it vectorises; the cells that pass are rare.
+#[inline(always)]
+fn local_maxima(probs: &[f32], grid: &Grid, floor: f32) -> Vec<usize> {
     let (rows, cols, n) = (grid.valid_rows, grid.valid_cols, grid.size);
-    let max2 = |a: f32, b: f32| if a > b { a } else { b };
     let along = |r: usize, out: &mut [f32]| {
         let row = &probs[r * n..r * n + cols];
-        out[0] = max2(row[0], row[1.min(cols - 1)]);
-        for c in 1..cols.saturating_sub(1) {
-            out[c] = max2(max2(row[c - 1], row[c]), row[c + 1]);
+        if cols == 1 {
+            out[0] = row[0];
+            return;
         }
-        if cols > 1 {
-            out[cols - 1] = max2(row[cols - 2], row[cols - 1]);
+        out[0] = max2(row[0], row[1]);
+        out[cols - 1] = max2(row[cols - 2], row[cols - 1]);
+        let inner = out[1..cols - 1].iter_mut().zip(row.iter().zip(&row[1..]).zip(&row[2..]));
+        for (o, ((&a, &b), &c)) in inner {
+            *o = max2(max2(a, b), c);
         }
     };
     // rolling window of the row maxima of rows r-1, r, r+1
     let mut win = [vec![0.0f32; cols], vec![0.0f32; cols], vec![0.0f32; cols]];
+    let mut hit = vec![0u8; cols];
     // row -1 does not exist: repeating row 0 leaves the maximum unchanged
     along(0, &mut win[1]);
-    win[0] = win[1].clone();
+    let (above, rest) = win.split_at_mut(1);
+    above[0].copy_from_slice(&rest[0]);
     let mut maxima = Vec::new();
     for r in 0..rows {
         if r + 1 < rows {
             along(r + 1, &mut win[2]);
         } else {
             // likewise for the row below the last
-            win[2] = win[1].clone();
+            let (done, below) = win.split_at_mut(2);
+            below[0].copy_from_slice(&done[1]);
         }
         let row = &probs[r * n..r * n + cols];
-        for c in 0..cols {
-            if row[c] >= max2(max2(win[0][c], win[1][c]), win[2][c]) {
-                maxima.push(r * n + c);
+        let around = win[0].iter().zip(&win[1]).zip(&win[2]);
+        for ((h, &p), ((&a, &b), &c)) in hit.iter_mut().zip(row).zip(around) {
+            *h = u8::from((p >= floor) & (p >= max2(max2(a, b), c)));
+        }
+        // most stretches of a row hold none: skip them sixteen cells at a time
+        for (k, chunk) in hit.chunks(16).enumerate() {
+            if chunk.iter().fold(0, |a, &h| a | h) != 0 {
+                let at = r * n + k * 16;
+                maxima.extend(chunk.iter().enumerate().filter(|(_, &h)| h != 0).map(|(c, _)| at + c));
             }
         }
         win.rotate_left(1);
@@ -256,37 +310,68 @@ fn local_maxima(probs: &[f32], grid: &Grid) -> Vec<usize> {
     maxima
 }
 
+#[inline(always)]
+fn max2(a: f32, b: f32) -> f32 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
 /// Greedy suppression over local maxima: take the most likely unclaimed
 /// local maximum, claim every unclaimed cell within `radius` cells of it;
 /// its mass is what it claimed. Only local maxima compete, so the flank of
 /// one broad peak is never mistaken for a second one. Ties go to the lower
 /// index (row-major order).
-fn distinct_peaks(probs: &[f32], grid: &Grid, radius: f64, count: usize) -> Vec<(usize, f64)> {
-    let (rows, cols, n) = (grid.valid_rows as isize, grid.valid_cols as isize, grid.size);
-    let mut claimed = vec![true; probs.len()];
-    for r in 0..grid.valid_rows {
-        claimed[r * n..r * n + grid.valid_cols].fill(false);
+///
+/// The greedy order is by probability, so the maxima below some floor come
+/// last: once `count` peaks have won above it, none below could have
+/// changed the answer (which cells a peak claims does not depend on the
+/// maxima considered). So the maxima of at least a thousandth of the top
+/// cell are tried first, then those of a millionth, then all of them, each
+/// only when the last gave fewer than `count` peaks; the answer is what
+/// all of them would give.
+#[inline(always)]
+fn distinct_peaks(probs: &[f32], grid: &Grid, radius: f64, count: usize, top: f32) -> Vec<(usize, f64)> {
+    for floor in [top * 1e-3, top * 1e-6] {
+        let peaks = greedy_peaks(probs, grid, radius, count, floor);
+        if peaks.len() >= count {
+            return peaks;
+        }
     }
-    // probabilities are finite and >= 0, so their bit patterns order like them
-    let mut order: BinaryHeap<(u32, Reverse<usize>)> =
-        local_maxima(probs, grid).into_iter().map(|i| (probs[i].to_bits(), Reverse(i))).collect();
-    let reach = radius.ceil() as isize;
+    greedy_peaks(probs, grid, radius, count, 0.0)
+}
+
+#[inline(always)]
+fn greedy_peaks(probs: &[f32], grid: &Grid, radius: f64, count: usize, floor: f32) -> Vec<(usize, f64)> {
+    let (rows, cols, n) = (grid.valid_rows, grid.valid_cols, grid.size);
+    let mut claimed = vec![true; probs.len()];
+    for r in 0..rows {
+        claimed[r * n..r * n + cols].fill(false);
+    }
+    // probabilities are finite and >= 0, so their bit patterns order like
+    // them; below them the index, inverted so that the lower one wins a tie
+    let key = |i: usize| u64::from(probs[i].to_bits()) << 32 | u64::from(!(i as u32));
+    let mut order: BinaryHeap<u64> = local_maxima(probs, grid, floor).into_iter().map(key).collect();
+    let reach = radius.ceil() as usize;
+    let r2 = radius * radius;
     let mut peaks = Vec::with_capacity(count);
     while peaks.len() < count {
-        let Some((_, Reverse(peak))) = order.pop() else { break };
+        let Some(k) = order.pop() else { break };
+        let peak = !(k as u32) as usize;
         if claimed[peak] {
             continue;
         }
-        let (pr, pc) = ((peak / n) as isize, (peak % n) as isize);
+        let (pr, pc) = (peak / n, peak % n);
         let mut mass = 0.0f64;
-        for r in (pr - reach).max(0)..=(pr + reach).min(rows - 1) {
-            for c in (pc - reach).max(0)..=(pc + reach).min(cols - 1) {
-                let d2 = ((r - pr).pow(2) + (c - pc).pow(2)) as f64;
-                let i = r as usize * n + c as usize;
-                if d2 <= radius * radius && !claimed[i] {
-                    claimed[i] = true;
-                    mass += f64::from(probs[i]);
-                }
+        for r in pr.saturating_sub(reach)..=(pr + reach).min(rows - 1) {
+            // the columns c with (r - pr)^2 + (c - pc)^2 <= radius^2
+            let Some(half) = half_chord(r2 - (r.abs_diff(pr) as f64).powi(2)) else { continue };
+            let span = r * n + pc.saturating_sub(half)..=r * n + (pc + half).min(cols - 1);
+            for (taken, &p) in claimed[span.clone()].iter_mut().zip(&probs[span]) {
+                mass += if *taken { 0.0 } else { f64::from(p) };
+                *taken = true;
             }
         }
         peaks.push((peak, mass));
@@ -294,20 +379,57 @@ fn distinct_peaks(probs: &[f32], grid: &Grid, radius: f64, count: usize) -> Vec<
     peaks
 }
 
+/// The largest whole h with h^2 <= `rest`, none for `rest` < 0.
+#[inline(always)]
+fn half_chord(rest: f64) -> Option<usize> {
+    if rest < 0.0 {
+        return None;
+    }
+    let mut h = rest.sqrt() as usize;
+    while ((h + 1) * (h + 1)) as f64 <= rest {
+        h += 1;
+    }
+    while h > 0 && (h * h) as f64 > rest {
+        h -= 1;
+    }
+    Some(h)
+}
+
 /// Smallest radius (in cells) around `peak` holding `fraction` of the mass,
 /// interpolated within quarter-cell distance bins; at least half a cell.
+/// Per row, the cells' bins are computed first (a loop that vectorises),
+/// then their mass is added into four banks of bins in turn: neighbouring
+/// cells often fall in the same bin, and one bank would make every addition
+/// wait for the previous one.
+#[inline(always)]
 fn radius_cells(probs: &[f32], grid: &Grid, peak: usize, fraction: f64) -> f64 {
     const BINS_PER_CELL: f32 = 4.0;
     let (pr, pc) = ((peak / grid.size) as f32, (peak % grid.size) as f32);
-    let max_d = ((grid.valid_rows.pow(2) + grid.valid_cols.pow(2)) as f64).sqrt();
-    let mut bins = vec![0.0f64; (max_d * f64::from(BINS_PER_CELL)) as usize + 2];
+    let cols = grid.valid_cols;
+    let max_d = ((grid.valid_rows.pow(2) + cols.pow(2)) as f64).sqrt();
+    let len = (max_d * f64::from(BINS_PER_CELL)) as usize + 2;
+    let mut banks = vec![[0.0f64; 4]; len];
+    let dc2: Vec<f32> = (0..cols).map(|c| (c as f32 - pc).powi(2)).collect();
+    let mut bin = vec![0u32; cols];
     for r in 0..grid.valid_rows {
         let dr2 = (r as f32 - pr).powi(2);
-        for (c, &p) in probs[r * grid.size..r * grid.size + grid.valid_cols].iter().enumerate() {
-            let d = (dr2 + (c as f32 - pc).powi(2)).sqrt();
-            bins[(d * BINS_PER_CELL) as usize] += f64::from(p);
+        for (b, &d2) in bin.iter_mut().zip(&dc2) {
+            // truncation; the distances are >= 0 (through i32: a float to
+            // u32 conversion has no vector instruction before AVX-512)
+            *b = ((dr2 + d2).sqrt() * BINS_PER_CELL) as i32 as u32;
+        }
+        let row = &probs[r * grid.size..r * grid.size + cols];
+        let (quads, tail) = (row.chunks_exact(4), row.len() / 4 * 4);
+        for (ps, bs) in quads.zip(bin.chunks_exact(4)) {
+            for k in 0..4 {
+                banks[bs[k] as usize][k] += f64::from(ps[k]);
+            }
+        }
+        for c in tail..cols {
+            banks[bin[c] as usize][c % 4] += f64::from(row[c]);
         }
     }
+    let bins: Vec<f64> = banks.iter().map(|b| (b[0] + b[1]) + (b[2] + b[3])).collect();
     let total: f64 = bins.iter().sum();
     let target = fraction * total;
     let mut acc = 0.0;
@@ -323,6 +445,7 @@ fn radius_cells(probs: &[f32], grid: &Grid, peak: usize, fraction: f64) -> f64 {
 
 /// The valid part of the distribution summed into at most `max_side` cells
 /// on the longer side, quantized to bytes (mass = value * scale).
+#[inline(always)]
 fn picture(probs: &[f32], grid: &Grid, max_side: usize) -> HeatmapImage {
     let (vw, vh) = (grid.valid_cols, grid.valid_rows);
     let factor = (vw.max(vh) as f64 / max_side as f64).max(1.0);

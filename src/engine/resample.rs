@@ -83,7 +83,9 @@ pub fn resize_normalise_into(
     let stride = 3 * width;
     let plane = side * side;
     let accumulate = accumulator();
-    let mut acc = vec![0.0f32; stride];
+    // one float more than the row, so that every pixel loads as four lanes
+    let mut acc = vec![0.0f32; stride + 1];
+    let (mul, add) = ([mul[0], mul[1], mul[2], 0.0], [add[0], add[1], add[2], 0.0]);
     for y in 0..out_h {
         // vertical: one output row as a weighted sum of whole input rows
         acc.fill(0.0);
@@ -92,30 +94,94 @@ pub fn resize_normalise_into(
             if wt == 0.0 {
                 continue;
             }
-            accumulate(&mut acc, &src[(s + t) * stride..(s + t + 1) * stride], wt);
+            accumulate(&mut acc[..stride], &src[(s + t) * stride..(s + t + 1) * stride], wt);
         }
         // horizontal: each output pixel from its window of that row
-        for x in 0..out_w {
-            let (s, w) = cols.window(x);
-            let px = &acc[3 * s..3 * (s + w.len())];
-            let mut v = [0.0f32; 3];
-            for (wt, p) in w.iter().zip(px.chunks_exact(3)) {
-                v[0] += wt * p[0];
-                v[1] += wt * p[1];
-                v[2] += wt * p[2];
-            }
-            let at = y * side + x;
-            for c in 0..3 {
-                // 8-bit like the trainer's resized image (round half up,
-                // clamp): the float-to-u8 cast truncates and saturates, which
-                // is floor-and-clamp here (v + 0.5 >= 0 but for clamping), in
-                // a few instructions where `floor` is a libm call on baseline
-                // x86-64 (1.2 % of an inference thread's time under load)
-                let q = f32::from((v[c] + 0.5) as u8);
-                dst[c * plane + at] = q * mul[c] + add[c];
-            }
+        horizontal(&acc, &cols, &mut dst[y * side..], plane, mul, add);
+    }
+}
+
+/// One output row of the horizontal pass: pixel `x` of `acc` (interleaved
+/// RGB with one float to spare) resampled by `cols`, rounded to 8 bits and
+/// normalised into `dst[x]`, `dst[plane + x]`, `dst[2 * plane + x]`.
+/// On x86-64 a pixel's three channels are one SSE vector (baseline, no
+/// detection needed); elsewhere the same arithmetic lane by lane. Both give
+/// the same floats: a multiply and an add each, in the same order.
+fn horizontal(acc: &[f32], cols: &Taps, dst: &mut [f32], plane: usize, mul: [f32; 4], add: [f32; 4]) {
+    let out_w = cols.start.len();
+    assert!(dst.len() > 2 * plane + out_w - 1 || out_w == 0);
+    let mut put = |x: usize, v: [f32; 4]| {
+        dst[x] = v[0];
+        dst[plane + x] = v[1];
+        dst[2 * plane + x] = v[2];
+    };
+    let window = |x: usize| {
+        let (s, w) = cols.window(x);
+        (&acc[3 * s..3 * (s + w.len()) + 1], w)
+    };
+    // two pixels at a time: their sums are two independent chains of
+    // additions, which the CPU overlaps (each pixel's order is unchanged)
+    for x in (0..out_w / 2 * 2).step_by(2) {
+        let [a, b] = pixel_pair([window(x), window(x + 1)], mul, add);
+        put(x, a);
+        put(x + 1, b);
+    }
+    if out_w % 2 == 1 {
+        let (px, w) = window(out_w - 1);
+        put(out_w - 1, pixel_lanes(px, w, mul, add));
+    }
+}
+
+/// Two pixels' `pixel_lanes`; each `px` holds its `w.len()` RGB pixels and
+/// one float more.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn pixel_pair(windows: [(&[f32], &[f32]); 2], mul: [f32; 4], add: [f32; 4]) -> [[f32; 4]; 2] {
+    use std::arch::x86_64::*;
+    let [(p0, w0), (p1, w1)] = windows;
+    assert!(w0.len() == w1.len() && p0.len() > 3 * w0.len() && p1.len() > 3 * w1.len());
+    // SAFETY: SSE2 is part of x86-64; every load reads p[3t..3t+4], inside
+    // `p` by the assertion above.
+    unsafe {
+        let (mut v0, mut v1) = (_mm_setzero_ps(), _mm_setzero_ps());
+        for t in 0..w0.len() {
+            v0 = _mm_add_ps(v0, _mm_mul_ps(_mm_set1_ps(w0[t]), _mm_loadu_ps(p0.as_ptr().add(3 * t))));
+            v1 = _mm_add_ps(v1, _mm_mul_ps(_mm_set1_ps(w1[t]), _mm_loadu_ps(p1.as_ptr().add(3 * t))));
+        }
+        let finish = |v: __m128| {
+            // 8-bit like the trainer's resized image (round half up, clamp):
+            // floor(v + 0.5) clamped to 0..=255 as the truncation of the
+            // clamped value (max first, which turns NaN into 0)
+            let clamped = _mm_min_ps(_mm_max_ps(_mm_add_ps(v, _mm_set1_ps(0.5)), _mm_setzero_ps()), _mm_set1_ps(255.0));
+            let q = _mm_cvtepi32_ps(_mm_cvttps_epi32(clamped));
+            let r = _mm_add_ps(_mm_mul_ps(q, _mm_loadu_ps(mul.as_ptr())), _mm_loadu_ps(add.as_ptr()));
+            let mut out = [0.0f32; 4];
+            _mm_storeu_ps(out.as_mut_ptr(), r);
+            out
+        };
+        [finish(v0), finish(v1)]
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[inline(always)]
+fn pixel_pair(windows: [(&[f32], &[f32]); 2], mul: [f32; 4], add: [f32; 4]) -> [[f32; 4]; 2] {
+    windows.map(|(px, w)| pixel_lanes(px, w, mul, add))
+}
+
+/// One pixel: its window's weighted sum per channel, rounded to 8 bits and
+/// normalised (lane 3 is spare).
+fn pixel_lanes(px: &[f32], w: &[f32], mul: [f32; 4], add: [f32; 4]) -> [f32; 4] {
+    let mut v = [0.0f32; 4];
+    for (t, &wt) in w.iter().enumerate() {
+        for c in 0..4 {
+            v[c] += wt * px[3 * t + c];
         }
     }
+    std::array::from_fn(|c| {
+        // the float-to-u8 cast truncates (and takes NaN to 0)
+        f32::from((v[c] + 0.5).clamp(0.0, 255.0) as u8) * mul[c] + add[c]
+    })
 }
 
 /// `acc += wt * row`, the vertical pass's inner loop (nearly all of the
@@ -187,6 +253,31 @@ mod tests {
         for (g, e) in got.iter().zip(want) {
             assert!((g - e).abs() < 1e-6, "{got:?}");
         }
+    }
+
+    #[test]
+    fn the_vector_pixels_are_the_lane_by_lane_ones() {
+        let mut seed = 3u32;
+        let mut next = move || {
+            seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (seed >> 8) as f32 / (1 << 24) as f32
+        };
+        let (mul, add) = ([1.0 / 58.4, 1.0 / 57.1, 1.0 / 57.4, 0.0], [-2.1, -2.0, -1.8, 0.0]);
+        for taps in [1usize, 2, 3, 6, 11] {
+            for _ in 0..200 {
+                // values around the rounding edges and beyond 0..=255
+                let px: Vec<f32> = (0..3 * taps + 1).map(|_| next() * 300.0 - 20.0).collect();
+                let raw: Vec<f32> = (0..taps).map(|_| next()).collect();
+                let sum: f32 = raw.iter().sum();
+                let w: Vec<f32> = raw.iter().map(|v| v / sum).collect();
+                let shifted: Vec<f32> = px.iter().map(|v| 255.0 - v).collect();
+                let [a, b] = pixel_pair([(&px, &w), (&shifted, &w)], mul, add);
+                assert_eq!(a[..3], pixel_lanes(&px, &w, mul, add)[..3], "taps {taps}: {px:?} {w:?}");
+                assert_eq!(b[..3], pixel_lanes(&shifted, &w, mul, add)[..3], "taps {taps}: {shifted:?} {w:?}");
+            }
+        }
+        let nan = [f32::NAN; 4];
+        assert_eq!(pixel_pair([(&nan, &[1.0]), (&nan, &[1.0])], [1.0; 4], [0.0; 4])[1][..3], [0.0; 3]);
     }
 
     #[test]

@@ -143,5 +143,108 @@ fn local_maxima_are_the_cells_no_neighbour_beats() {
         .map(|(r, c)| r * n + c)
         .collect();
     assert!(!brute.is_empty());
-    assert_eq!(local_maxima(&probs, &g), brute);
+    assert_eq!(local_maxima(&probs, &g, f32::NEG_INFINITY), brute);
+    // a floor keeps only the maxima at or above it
+    let high: Vec<usize> = brute.iter().copied().filter(|&i| probs[i] >= 9.0).collect();
+    assert_eq!(local_maxima(&probs, &g, 9.0), high);
+}
+
+/// The straightforward forms of the peak search and the 68 % radius (every
+/// local maximum by brute force in one heap, every cell's distance binned in
+/// one pass), against which the fast ones must give the same answers.
+fn reference_peaks(probs: &[f32], g: &Grid, radius: f64, count: usize) -> Vec<(usize, f64)> {
+    let (rows, cols, n) = (g.valid_rows, g.valid_cols, g.size);
+    let is_max = |r: usize, c: usize| {
+        (r.saturating_sub(1)..=(r + 1).min(rows - 1))
+            .all(|rr| (c.saturating_sub(1)..=(c + 1).min(cols - 1)).all(|cc| probs[rr * n + cc] <= probs[r * n + c]))
+    };
+    let mut order: BinaryHeap<(u32, std::cmp::Reverse<usize>)> = (0..rows * cols)
+        .map(|k| (k / cols, k % cols))
+        .filter(|&(r, c)| is_max(r, c))
+        .map(|(r, c)| (probs[r * n + c].to_bits(), std::cmp::Reverse(r * n + c)))
+        .collect();
+    let mut claimed: Vec<bool> = (0..probs.len()).map(|i| i / n >= rows || i % n >= cols).collect();
+    let mut peaks = Vec::new();
+    while peaks.len() < count {
+        let Some((_, std::cmp::Reverse(peak))) = order.pop() else { break };
+        if claimed[peak] {
+            continue;
+        }
+        let (pr, pc) = ((peak / n) as f64, (peak % n) as f64);
+        let mut mass = 0.0;
+        for i in 0..probs.len() {
+            let d2 = ((i / n) as f64 - pr).powi(2) + ((i % n) as f64 - pc).powi(2);
+            if d2 <= radius * radius && !claimed[i] {
+                claimed[i] = true;
+                mass += f64::from(probs[i]);
+            }
+        }
+        peaks.push((peak, mass));
+    }
+    peaks
+}
+
+fn reference_radius(probs: &[f32], g: &Grid, peak: usize, fraction: f64) -> f64 {
+    let (pr, pc) = ((peak / g.size) as f32, (peak % g.size) as f32);
+    let max_d = ((g.valid_rows.pow(2) + g.valid_cols.pow(2)) as f64).sqrt();
+    let mut bins = vec![0.0f64; (max_d * 4.0) as usize + 2];
+    for r in 0..g.valid_rows {
+        for c in 0..g.valid_cols {
+            let d = ((r as f32 - pr).powi(2) + (c as f32 - pc).powi(2)).sqrt();
+            bins[(d * 4.0) as usize] += f64::from(probs[r * g.size + c]);
+        }
+    }
+    let target = fraction * bins.iter().sum::<f64>();
+    let mut acc = 0.0;
+    for (i, m) in bins.iter().enumerate() {
+        if acc + m >= target && *m > 0.0 {
+            return ((i as f64 + (target - acc) / m) / 4.0).max(0.5);
+        }
+        acc += m;
+    }
+    max_d
+}
+
+#[test]
+fn the_fast_peak_search_and_radius_answer_as_the_plain_ones() {
+    let n = 40;
+    let g = Grid { size: n, cell_px: 1.0, cell_center: 0.5, scale: 1.0, valid_cols: 37, valid_rows: 33 };
+    let mut seed = 7u64;
+    let mut uniform = move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        (seed >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let bump = |i: usize, cx: f32, cy: f32, s: f32| {
+        let (x, y) = ((i % n) as f32, (i / n) as f32);
+        (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * s * s)).exp()
+    };
+    // logits: noise (many maxima), two bumps on a flat floor (plateaus, the
+    // lower floors tried), one sharp peak with the rest far below it (every
+    // floor tried), quantised noise (ties everywhere)
+    let fields: Vec<Vec<f32>> = vec![
+        (0..n * n).map(|_| uniform() * 3.0).collect(),
+        (0..n * n).map(|i| 8.0 * bump(i, 9.0, 11.0, 2.0) + 7.5 * bump(i, 28.0, 20.0, 3.0)).collect(),
+        (0..n * n).map(|i| if i == 5 * n + 30 { 40.0 } else { uniform() }).collect(),
+        (0..n * n).map(|i| 30.0 * bump(i, 20.0, 15.0, 1.5) + uniform()).collect(),
+        (0..n * n).map(|_| (uniform() * 4.0).floor()).collect(),
+    ];
+    for (f, logits) in fields.iter().enumerate() {
+        let probs = softmax_valid(logits, &g);
+        let top = lane_max(&probs);
+        for (radius, count) in [(2.0, 2), (2.0, 5), (4.5, 2), (7.3, 32), (30.0, 3)] {
+            let fast = distinct_peaks(&probs, &g, radius, count, top);
+            let plain = reference_peaks(&probs, &g, radius, count);
+            assert_eq!(fast.len(), plain.len(), "field {f}, radius {radius}, count {count}");
+            for (a, b) in fast.iter().zip(&plain) {
+                assert_eq!(a.0, b.0, "field {f}, radius {radius}, count {count}");
+                assert!((a.1 - b.1).abs() <= 1e-12 * b.1.max(1e-30), "field {f}: mass {} vs {}", a.1, b.1);
+            }
+        }
+        for peak in [0, 5 * n + 30, 17 * n + 18, 32 * n + 36] {
+            let (fast, plain) = (radius_cells(&probs, &g, peak, 0.68), reference_radius(&probs, &g, peak, 0.68));
+            assert!((fast - plain).abs() < 1e-9, "field {f}, peak {peak}: {fast} vs {plain}");
+        }
+    }
 }
