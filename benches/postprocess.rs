@@ -1,7 +1,8 @@
 //! Heatmap -> pose and confidence: softmax over the valid cells, peak, 68 %
 //! radius, distinct peaks (ambiguity, top-k) and the optional picture, on a
 //! heatmap of the bundle's size with two competing bumps (the ambiguous
-//! case) and on a diffuse one (a weak model's answer).
+//! case), the same with noise on every cell, and a diffuse one (a weak
+//! model's answer).
 
 use std::path::Path;
 
@@ -33,6 +34,16 @@ fn bench(c: &mut Criterion) {
     let peaked = head(two_bumps(spec.heatmap_size));
     // A weak model's answer: mass spread over the whole plan.
     let diffuse = head((0..spec.heatmap_size.pow(2)).map(|i| ((i * 7919 % 1000) as f32) * 1e-3).collect());
+    // The two bumps with noise of half a logit on every cell, as a trained
+    // model's heatmaps have (no plateau of equal cells: about one cell in
+    // nine is a local maximum).
+    let noisy = head(
+        two_bumps(spec.heatmap_size)
+            .iter()
+            .enumerate()
+            .map(|(i, l)| l + ((i * 7919 + 13) % 1009) as f32 / 1009.0 * 0.5)
+            .collect(),
+    );
     let params = PostParams { suppression_radius_m: 2.0, ambiguity_ratio: 0.5 };
     let mut g = c.benchmark_group("postprocess");
     // A 1600x1200 plan at 20 px/m (the 2 m suppression radius is ~5 cells),
@@ -45,6 +56,8 @@ fn bench(c: &mut Criterion) {
             ("top_5", &peaked, Options { top_k: 5, heatmap_size: 0 }),
             ("top_5_heatmap_64", &peaked, Options { top_k: 5, heatmap_size: 64 }),
             ("diffuse_pose_only", &diffuse, Options { top_k: 0, heatmap_size: 0 }),
+            ("noisy_pose_only", &noisy, Options { top_k: 0, heatmap_size: 0 }),
+            ("noisy_top_5", &noisy, Options { top_k: 5, heatmap_size: 0 }),
         ] {
             g.bench_with_input(BenchmarkId::new(plan, name), &options, |b, o| {
                 b.iter(|| postprocess(out, &spec, &geometry, ppm, &params, o))
