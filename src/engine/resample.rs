@@ -109,7 +109,7 @@ pub fn resize_normalise_into(
 /// the same floats: a multiply and an add each, in the same order.
 fn horizontal(acc: &[f32], cols: &Taps, dst: &mut [f32], plane: usize, mul: [f32; 4], add: [f32; 4]) {
     let out_w = cols.start.len();
-    assert!(dst.len() > 2 * plane + out_w - 1 || out_w == 0);
+    assert!(out_w == 0 || dst.len() >= 2 * plane + out_w);
     let mut put = |x: usize, v: [f32; 4]| {
         dst[x] = v[0];
         dst[plane + x] = v[1];
