@@ -346,6 +346,10 @@ fn distinct_peaks(probs: &[f32], grid: &Grid, radius: f64, count: usize, top: f3
 #[inline(always)]
 fn greedy_peaks(probs: &[f32], grid: &Grid, radius: f64, count: usize, floor: f32) -> Vec<(usize, f64)> {
     let (rows, cols, n) = (grid.valid_rows, grid.valid_cols, grid.size);
+    assert!(probs.len() <= u32::MAX as usize, "heatmap indices must fit the heap keys");
+    // no cell lies farther than the grid's diagonal, so a larger radius
+    // claims the same cells (and a huge one would overflow the spans)
+    let radius = radius.min(((rows * rows + cols * cols) as f64).sqrt() + 1.0);
     let mut claimed = vec![true; probs.len()];
     for r in 0..rows {
         claimed[r * n..r * n + cols].fill(false);

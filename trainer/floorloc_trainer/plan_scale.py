@@ -6,7 +6,10 @@ Evaluates a bundle's weights on the test floors (as `evaluate` does) with
 each plan re-preprocessed from its original raster at other input sizes:
 the floorplan encoder is convolutional, so it runs at any size; its learned
 position grid is resized bilinearly and the fusion's token grid follows the
-size. With `--thirds`, single-frame figures per third of the floors by the
+size. For the CNN configurations with the semantic head (the shipped
+0.10.0's kind); the ViT, the room-context attention and the geometric heads
+have grids of their own and are refused. The pool's rasters are 1-3x the
+bundle's input size, so at larger sizes some plans are upsampled. With `--thirds`, single-frame figures per third of the floors by the
 plan's pixels per meter at the bundle's own input size (large floors have
 few pixels per meter).
 """
@@ -34,8 +37,11 @@ def at_plan_size(model: SLoFT, size: int) -> SLoFT:
     """The same weights with the floorplan input at `size` pixels a side."""
     cfg = model.cfg
     plan_cfg = dataclasses.replace(cfg.floorplan, size=size)
-    if size % cfg.floorplan.patch:
-        raise ValueError(f"size {size} is not a multiple of the plan's token stride {cfg.floorplan.patch}")
+    if cfg.floorplan.kind != "cnn" or cfg.floorplan.room_context == "attn" or cfg.geometric:
+        raise ValueError(f"{cfg.name}: only CNN plan encoders without grid attention or geometric heads")
+    # the context branches go down twice more by 2 and come back up
+    if size % (4 * cfg.floorplan.patch):
+        raise ValueError(f"size {size} is not a multiple of 4x the plan's token stride {cfg.floorplan.patch}")
     new_cfg: ModelConfig = dataclasses.replace(cfg, floorplan=plan_cfg)
     g0, g1 = cfg.floorplan.grid, plan_cfg.grid
     state = {}
@@ -91,8 +97,9 @@ def main(argv=None):
         with torch.no_grad():
             if args.thirds:
                 res = {}
-                for lo, hi in zip(edges[:-1], edges[1:]):
-                    part = [fs for fs, p in zip(sized, own_ppm) if lo <= p <= hi]
+                for third, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+                    # half-open thirds, the last one closed
+                    part = [fs for fs, p in zip(sized, own_ppm) if lo <= p and (p < hi or third == 2)]
                     single = evaluate.run(model, part, model.cfg, np.random.default_rng(0))["single"]
                     res[f"{lo:.1f}-{hi:.1f} px/m at {cfg.floorplan.size}"] = figures(single)
             else:

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from floorloc_trainer import config
@@ -28,6 +29,9 @@ def test_the_same_weights_run_at_another_plan_size():
     assert tokens.shape == (1, (side // cfg.floorplan.patch) ** 2, cfg.dim)
     assert heat.shape == (2, 1, side, side)
     assert torch.isfinite(heat).all() and orient.shape == (2, 2)
+    # a size the context branches cannot go down and up again
+    with pytest.raises(ValueError):
+        at_plan_size(model, cfg.floorplan.size + cfg.floorplan.patch)
 
 
 def test_replan_moves_the_ground_truth_with_the_plan():

@@ -233,7 +233,9 @@ fn the_fast_peak_search_and_radius_answer_as_the_plain_ones() {
     for (f, logits) in fields.iter().enumerate() {
         let probs = softmax_valid(logits, &g);
         let top = lane_max(&probs);
-        for (radius, count) in [(2.0, 2), (2.0, 5), (4.5, 2), (7.3, 32), (30.0, 3)] {
+        // the last radius is far beyond the grid (a large --suppression-radius-m
+        // on a tiny plan of many pixels per meter): one peak claims everything
+        for (radius, count) in [(2.0, 2), (2.0, 5), (4.5, 2), (7.3, 32), (30.0, 3), (1e12, 3)] {
             let fast = distinct_peaks(&probs, &g, radius, count, top);
             let plain = reference_peaks(&probs, &g, radius, count);
             assert_eq!(fast.len(), plain.len(), "field {f}, radius {radius}, count {count}");
