@@ -106,7 +106,9 @@ pub fn postprocess(
 
 /// The same code compiled for AVX2: the release build targets baseline
 /// x86-64, whose SSE2 loops are half as wide. Both give the same floats
-/// (Rust never fuses a multiply and an add on its own).
+/// (Rust never fuses a multiply and an add on its own). The parameter list
+/// is written out again on purpose: a generic `with_avx2(closure)` leaves
+/// the closure a function of its own, compiled without AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn postprocess_avx2(
@@ -131,11 +133,10 @@ fn postprocess_with(
     options: &Options,
 ) -> Estimate {
     let grid = Grid::new(spec, plan, out.heatmap_size);
-    let probs = softmax_valid(&out.heatmap, &grid);
+    let (probs, top) = softmax_valid(&out.heatmap, &grid);
     // Heatmap cells -> meters.
     let cell_m = grid.cell_px / grid.scale / pixels_per_meter;
     let suppression_cells = (params.suppression_radius_m / cell_m).max(2.0);
-    let top = lane_max(&probs);
     let peaks = distinct_peaks(&probs, &grid, suppression_cells, options.top_k.max(2), top);
     let (peak, peak_mass) = peaks.first().copied().unwrap_or((0, 0.0));
     let second_peak_ratio = match peaks.get(1) {
@@ -177,9 +178,10 @@ pub fn yaw_degrees(cos: f64, sin: f64) -> f64 {
     }
 }
 
-/// Probabilities over the full grid; padding cells get exactly 0.
+/// Probabilities over the full grid (padding cells get exactly 0) and the
+/// largest of them: the top logit's cell, e^0 = 1 times the normaliser.
 #[inline(always)]
-fn softmax_valid(logits: &[f32], grid: &Grid) -> Vec<f32> {
+fn softmax_valid(logits: &[f32], grid: &Grid) -> (Vec<f32>, f32) {
     let mut probs = vec![0.0f32; logits.len()];
     let rows = || (0..grid.valid_rows).map(|r| r * grid.size..r * grid.size + grid.valid_cols);
     // NaN logits (a broken model) never win a comparison: they get 0 below
@@ -197,7 +199,7 @@ fn softmax_valid(logits: &[f32], grid: &Grid) -> Vec<f32> {
     }
     let inv = if sum > 0.0 && sum.is_finite() { (1.0 / sum) as f32 } else { 0.0 };
     probs.iter_mut().for_each(|p| *p *= inv);
-    probs
+    (probs, inv)
 }
 
 /// Largest non-NaN value; eight independent lanes so that it vectorises
@@ -298,13 +300,7 @@ fn local_maxima(probs: &[f32], grid: &Grid, floor: f32) -> Vec<usize> {
         for ((h, &p), ((&a, &b), &c)) in hit.iter_mut().zip(row).zip(around) {
             *h = u8::from((p >= floor) & (p >= max2(max2(a, b), c)));
         }
-        // most stretches of a row hold none: skip them sixteen cells at a time
-        for (k, chunk) in hit.chunks(16).enumerate() {
-            if chunk.iter().fold(0, |a, &h| a | h) != 0 {
-                let at = r * n + k * 16;
-                maxima.extend(chunk.iter().enumerate().filter(|(_, &h)| h != 0).map(|(c, _)| at + c));
-            }
-        }
+        maxima.extend(hit.iter().enumerate().filter(|(_, &h)| h != 0).map(|(c, _)| r * n + c));
         win.rotate_left(1);
     }
     maxima

@@ -231,8 +231,8 @@ fn the_fast_peak_search_and_radius_answer_as_the_plain_ones() {
         (0..n * n).map(|_| (uniform() * 4.0).floor()).collect(),
     ];
     for (f, logits) in fields.iter().enumerate() {
-        let probs = softmax_valid(logits, &g);
-        let top = lane_max(&probs);
+        let (probs, top) = softmax_valid(logits, &g);
+        assert_eq!(top, lane_max(&probs));
         // the last radius is far beyond the grid (a large --suppression-radius-m
         // on a tiny plan of many pixels per meter): one peak claims everything
         for (radius, count) in [(2.0, 2), (2.0, 5), (4.5, 2), (7.3, 32), (30.0, 3), (1e12, 3)] {
