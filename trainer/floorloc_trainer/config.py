@@ -94,6 +94,10 @@ class ModelConfig:
     # name of the generated data (pools, room maps) this configuration trains on:
     # configurations with the same input sizes share it ("" = name)
     data: str = ""
+    # the plan input size the pools' rasters are drawn for (1-3x it a side; 0 = floorplan.size):
+    # a configuration with a larger plan input trains and is evaluated on the same rasters and
+    # frames as the one it grew from, each plan preprocessed again at its own size (data.replan)
+    raster_size: int = 0
 
     @property
     def plan_walls(self) -> bool:
@@ -103,6 +107,10 @@ class ModelConfig:
     @property
     def data_name(self) -> str:
         return self.data or self.name
+
+    @property
+    def raster_base(self) -> int:
+        return self.raster_size or self.floorplan.size
     geo_hidden: int = 128  # hidden width of the view-side depth head
     geo_column: int = 48  # per-image-column features of the view-side depth head
     room_classes: int = 10  # the synthetic world's 9 room types + "no room"
@@ -220,6 +228,18 @@ def tiny_yaw_readout() -> ModelConfig:
     return replace(tiny_pooled_h16(), dir_refine=False, orientation_sharpen=2.0)
 
 
+def tiny_plan256() -> ModelConfig:
+    """`tiny-yaw-readout` (0.10.0's stages) with the floorplan at 256 pixels a
+    side instead of 192 (a 64x64 token grid): 0.10.0 finds the right room on
+    the largest third of the test floors (5.5-8.2 px/m at 192) least often
+    (R@1m 17 % against 41 % on the smallest third). Trained on 0.10.0's pools,
+    the plans preprocessed again at 256 from the same rasters."""
+    from dataclasses import replace
+
+    t = tiny_yaw_readout()
+    return replace(t, floorplan=replace(t.floorplan, size=256), raster_size=t.floorplan.size)
+
+
 def tiny_heading() -> ModelConfig:
     """`tiny-pooled-h16` with the heading head (model.HeadingHead): a probe
     (probe_yaw --view tokens --plan tokens) found the heading in the frozen
@@ -253,7 +273,7 @@ def tiny_rooms(kind: str):
 
 
 CONFIGS = {"paper": paper, "tiny": tiny, "tiny-pooled": tiny_pooled, "tiny-pooled-h16": tiny_pooled_h16,
-           "tiny-yaw-readout": tiny_yaw_readout, "tiny-heading": tiny_heading,
+           "tiny-yaw-readout": tiny_yaw_readout, "tiny-plan256": tiny_plan256, "tiny-heading": tiny_heading,
            "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
            "tiny-walls": tiny_walls, "tiny-yawctx": tiny_yaw_context,
            "tiny-spread": tiny_rooms("spread"), "tiny-attn": tiny_rooms("attn")}

@@ -10,7 +10,7 @@ with augmentation so that one plan encode serves several frames.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -56,7 +56,7 @@ def _floor_and_plan(seed: int, split: str, cfg: ModelConfig):
     rotation = float(rng.choice([0.0, 90.0, 180.0, 270.0]))
     # plans arrive at any resolution; render them between 1x and 3x the model's
     # input so the downscale (and what it does to labels and thin lines) varies
-    ppm = float(rng.uniform(1.0, 3.0)) * cfg.floorplan.size / max(floor.width, floor.height)
+    ppm = float(rng.uniform(1.0, 3.0)) * cfg.raster_base / max(floor.width, floor.height)
     plan = world.render_plan(floor, rng, ppm=ppm, rotation_deg=rotation)
     return floor, plan, rng
 
@@ -64,9 +64,10 @@ def _floor_and_plan(seed: int, split: str, cfg: ModelConfig):
 OUTSIDE = len(world.ROOM_TYPES)  # room-map class of walls' outside, padding, no room
 
 
-def room_map(seed: int, split: str, cfg: ModelConfig) -> np.ndarray:
-    """uint8 [Sf, Sf]: the room type under every preprocessed floorplan pixel
-    of the pool's plan of this floor (OUTSIDE where there is no room)."""
+def room_index_map(seed: int, split: str, cfg: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
+    """int64 [Sf, Sf]: the index of the room (in floor.rooms) under every
+    preprocessed floorplan pixel of the pool's plan of this floor, -1 where
+    there is none (walls, outside, padding); and the room types by index."""
     floor, plan, _ = _floor_and_plan(seed, split, cfg)
     sf = cfg.floorplan.size
     geo = letterbox_geometry(plan.size[0], plan.size[1], sf)
@@ -78,11 +79,17 @@ def room_map(seed: int, split: str, cfg: ModelConfig) -> np.ndarray:
     inside = (ix >= 0) & (iy >= 0) & (ix < gw) & (iy < gh)
     room = np.full(px.shape[0], -1, np.int64)
     room[inside] = floor.grid[iy[inside], ix[inside]]
-    types = np.array([r.type_index for r in floor.rooms] + [OUTSIDE], np.uint8)
-    out = types[room].reshape(sf, sf)  # room -1 picks OUTSIDE
-    out[geo.height:, :] = OUTSIDE
-    out[:, geo.width:] = OUTSIDE
-    return out
+    room = room.reshape(sf, sf)
+    room[geo.height:, :] = -1
+    room[:, geo.width:] = -1
+    return room, np.array([r.type_index for r in floor.rooms], np.uint8)
+
+
+def room_map(seed: int, split: str, cfg: ModelConfig) -> np.ndarray:
+    """uint8 [Sf, Sf]: the room type under every preprocessed floorplan pixel
+    of the pool's plan of this floor (OUTSIDE where there is no room)."""
+    room, types = room_index_map(seed, split, cfg)
+    return np.append(types, np.uint8(OUTSIDE))[room]  # room -1 picks OUTSIDE
 
 
 def build_room_maps(split: str, floors: int, cfg: ModelConfig, progress: bool = True) -> np.ndarray:
@@ -116,6 +123,22 @@ def make_floor_sample(seed: int, split: str, cfg: ModelConfig, walks: int, frame
         yaws.append(yw)
     return FloorSample(seed, tensor, valid, geo.scale, plan.ppm, plan.image, np.stack(views),
                        np.asarray(xys, np.float32), np.asarray(yaws, np.float32), bool(floor.is_ambiguous))
+
+
+def replan(pool: list[FloorSample], size: int, cfg: ModelConfig, in_place: bool = False) -> list[FloorSample]:
+    """The pool with every plan preprocessed again from its raster at `size`
+    pixels a side (the ground truth moved alike): what make_floor_sample gives
+    for a configuration of that plan size on the same rasters. in_place: the
+    samples are replaced in `pool` itself, one at a time (a large pool's old
+    plans are freed as it goes)."""
+    out = pool if in_place else [None] * len(pool)
+    for i, fs in enumerate(pool):
+        tensor, geo = preprocess(fs.plan_image, size, cfg.mean, cfg.std)
+        valid = np.zeros((size, size), bool)
+        valid[: geo.height, : geo.width] = True
+        xy = (fs.xy / fs.scale * geo.scale).astype(np.float32)
+        out[i] = replace(fs, plan=tensor, valid=valid, scale=geo.scale, xy=xy)
+    return out
 
 
 def build_pool(split: str, floors: int, cfg: ModelConfig, walks: int = 4, frames: int = 7,

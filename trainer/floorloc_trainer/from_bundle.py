@@ -180,3 +180,36 @@ def model_from_bundle(bundle: Path) -> SLoFT:
     model.aggregator = make_aggregator(cfg)
     model.aggregator.load_state_dict(agg)
     return model.eval()
+
+
+def at_plan_size(model: SLoFT, size: int) -> SLoFT:
+    """The same weights with the floorplan input at `size` pixels a side
+    (eval mode), on the same rasters (the configuration's raster_size). The
+    floorplan encoder is convolutional and runs at any size; its learned
+    position grid is resized bilinearly, and the fusion's token grid follows
+    the size. For CNN plan encoders without grid attention or geometric heads
+    (those have grids of their own)."""
+    import dataclasses
+
+    import torch.nn.functional as F
+
+    cfg = model.cfg
+    if cfg.floorplan.kind != "cnn" or cfg.floorplan.room_context == "attn" or cfg.geometric:
+        raise ValueError(f"{cfg.name}: only CNN plan encoders without grid attention or geometric heads")
+    # the context branches go down twice more by 2 and come back up
+    if size % (4 * cfg.floorplan.patch):
+        raise ValueError(f"size {size} is not a multiple of 4x the plan's token stride {cfg.floorplan.patch}")
+    rasters = cfg.raster_base
+    new_cfg = dataclasses.replace(cfg, floorplan=dataclasses.replace(cfg.floorplan, size=size),
+                                  raster_size=0 if rasters == size else rasters)
+    g0, g1 = cfg.floorplan.grid, new_cfg.floorplan.grid
+    state = {}
+    for key, value in model.state_dict().items():
+        if key.startswith("floorplan_encoder") and value.ndim == 3 and value.shape[1] == g0 * g0:
+            grid = value.reshape(1, g0, g0, -1).permute(0, 3, 1, 2)
+            grid = F.interpolate(grid, size=(g1, g1), mode="bilinear", align_corners=False)
+            value = grid.permute(0, 2, 3, 1).reshape(1, g1 * g1, -1)
+        state[key] = value
+    out = SLoFT(new_cfg)
+    out.load_state_dict(state)
+    return out.eval()

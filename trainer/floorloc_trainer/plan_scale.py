@@ -11,66 +11,71 @@ size. For the CNN configurations with the semantic head (the shipped
 have grids of their own and are refused. The pool's rasters are 1-3x the
 bundle's input size, so at larger sizes some plans are upsampled. With `--thirds`, single-frame figures per third of the floors by the
 plan's pixels per meter at the bundle's own input size (large floors have
-few pixels per meter).
+few pixels per meter); with `--thirds --rooms`, in which room the peak falls
+(the true one, another of the same type, one of another type).
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from . import evaluate
-from .config import ModelConfig
-from .data import FloorSample
-from .from_bundle import model_from_bundle
-from .model import SLoFT
-from .preprocess import preprocess
+from .data import frames_to_tensor, replan, room_index_map
+from .from_bundle import at_plan_size, model_from_bundle
 from .train import load_or_build_pool
-
-
-def at_plan_size(model: SLoFT, size: int) -> SLoFT:
-    """The same weights with the floorplan input at `size` pixels a side."""
-    cfg = model.cfg
-    plan_cfg = dataclasses.replace(cfg.floorplan, size=size)
-    if cfg.floorplan.kind != "cnn" or cfg.floorplan.room_context == "attn" or cfg.geometric:
-        raise ValueError(f"{cfg.name}: only CNN plan encoders without grid attention or geometric heads")
-    # the context branches go down twice more by 2 and come back up
-    if size % (4 * cfg.floorplan.patch):
-        raise ValueError(f"size {size} is not a multiple of 4x the plan's token stride {cfg.floorplan.patch}")
-    new_cfg: ModelConfig = dataclasses.replace(cfg, floorplan=plan_cfg)
-    g0, g1 = cfg.floorplan.grid, plan_cfg.grid
-    state = {}
-    for key, value in model.state_dict().items():
-        if key.startswith("floorplan_encoder") and value.ndim == 3 and value.shape[1] == g0 * g0:
-            grid = value.reshape(1, g0, g0, -1).permute(0, 3, 1, 2)
-            grid = F.interpolate(grid, size=(g1, g1), mode="bilinear", align_corners=False)
-            value = grid.permute(0, 2, 3, 1).reshape(1, g1 * g1, -1)
-        state[key] = value
-    out = SLoFT(new_cfg)
-    out.load_state_dict(state)
-    return out.eval()
-
-
-def replan(pool: list[FloorSample], size: int, cfg: ModelConfig) -> list[FloorSample]:
-    """The pool with every plan preprocessed from its raster at `size`."""
-    out = []
-    for fs in pool:
-        tensor, geo = preprocess(fs.plan_image, size, cfg.mean, cfg.std)
-        valid = np.zeros((size, size), bool)
-        valid[: geo.height, : geo.width] = True
-        xy = (fs.xy / fs.scale * geo.scale).astype(np.float32)
-        out.append(dataclasses.replace(fs, plan=tensor, valid=valid, scale=geo.scale, xy=xy))
-    return out
 
 
 def figures(r: dict) -> dict:
     keys = ("r_0_5m", "r_1m", "r_1m_30deg", "median_xy_m", "median_yaw_deg", "frames")
     return {k: r[k] for k in keys}
+
+
+ROOM_OUTCOMES = ("true room", "same type", "other type", "no room")
+
+
+@torch.no_grad()
+def room_outcomes(model, pool: list, split: str = "test") -> list[dict]:
+    """Single frames (the last of each walk): in which room the heatmap's peak
+    falls, against the true room: the true room itself, another room of the
+    same type, a room of another type, or no room; with the floor's room
+    counts and the position error."""
+    cfg = model.cfg
+    rows = []
+    for fs in pool:
+        room, types = room_index_map(fs.seed, split, cfg)
+        tokens = model.floorplan_encoder(torch.from_numpy(fs.plan)[None])
+        frames = frames_to_tensor(fs.frames[:, -1], cfg.image.size, cfg.mean, cfg.std)
+        heat, _, _ = model.fusion(model.image_encoder(frames), tokens.expand(frames.shape[0], -1, -1))
+        side = room.shape[0]
+        for w in range(frames.shape[0]):
+            peak = int(np.argmax(np.where(fs.valid, heat[w, 0].numpy(), -np.inf)))
+            pi, pj = divmod(peak, side)
+            tx, ty = fs.xy[w, -1]
+            true = room[min(int(ty), side - 1), min(int(tx), side - 1)]
+            got = room[pi, pj]
+            if got == true:
+                outcome = "true room"
+            elif got < 0:
+                outcome = "no room"
+            else:
+                outcome = "same type" if true >= 0 and types[got] == types[true] else "other type"
+            rows.append({"outcome": outcome, "rooms": len(types),
+                         "same_type_rooms": int((types == types[true]).sum()) if true >= 0 else 0,
+                         "err_m": float(np.hypot(pj + 0.5 - tx, pi + 0.5 - ty) / fs.scale / fs.ppm)})
+    return rows
+
+
+def room_figures(rows: list[dict]) -> dict:
+    within = [r["err_m"] <= 1 for r in rows if r["outcome"] == "true room"]
+    return {"frames": len(rows), "rooms_per_floor": float(np.mean([r["rooms"] for r in rows])),
+            "rooms_of_the_true_type": float(np.mean([r["same_type_rooms"] for r in rows])),
+            **{k: float(np.mean([r["outcome"] == k for r in rows])) for k in ROOM_OUTCOMES},
+            "r_1m": float(np.mean([r["err_m"] <= 1 for r in rows])),
+            "r_1m_in_the_true_room": float(np.mean(within)) if within else float("nan")}
 
 
 def main(argv=None):
@@ -80,6 +85,8 @@ def main(argv=None):
     ap.add_argument("--test-floors", type=int, default=150)
     ap.add_argument("--test-walks", type=int, default=6)
     ap.add_argument("--thirds", action="store_true", help="single-frame figures per third of the floors by px/m")
+    ap.add_argument("--rooms", action="store_true",
+                    help="with --thirds: in which room the single frames' peaks fall (room_outcomes)")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--cache", type=Path, default=Path(".cache"))
     args = ap.parse_args(argv)
@@ -100,8 +107,12 @@ def main(argv=None):
                 for third, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
                     # half-open thirds, the last one closed
                     part = [fs for fs, p in zip(sized, own_ppm) if lo <= p and (p < hi or third == 2)]
-                    single = evaluate.run(model, part, model.cfg, np.random.default_rng(0))["single"]
-                    res[f"{lo:.1f}-{hi:.1f} px/m at {cfg.floorplan.size}"] = figures(single)
+                    key = f"{lo:.1f}-{hi:.1f} px/m at {cfg.floorplan.size}"
+                    if args.rooms:
+                        res[key] = room_figures(room_outcomes(model, part))
+                    else:
+                        single = evaluate.run(model, part, model.cfg, np.random.default_rng(0))["single"]
+                        res[key] = figures(single)
             else:
                 full = evaluate.run(model, sized, model.cfg, np.random.default_rng(0))
                 res = {mode: figures(full[mode]) for mode in ("single", "sequence")}

@@ -15,6 +15,7 @@ import os
 import pickle
 import random
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ import torch
 
 from . import config as configs
 from . import world
-from .data import Batcher, build_pool, build_room_maps, frames_to_tensor
+from .data import Batcher, build_pool, build_room_maps, frames_to_tensor, replan
 from .losses import loss_weights, total_loss
 from .model import SLoFT
 
@@ -131,8 +132,14 @@ def cached(cache_dir: Path | None, name: str, build):
     return value
 
 
+def _sized(cfg) -> str:
+    """The cache names' mark of a plan input other than the rasters' own size."""
+    return "" if cfg.floorplan.size == cfg.raster_base else f"-plan{cfg.floorplan.size}"
+
+
 def load_or_build_rooms(split: str, floors: int, cfg, cache_dir: Path | None) -> np.ndarray:
-    return cached(cache_dir, f"rooms-{cfg.data_name}-{split}-{floors}.pkl", lambda: build_room_maps(split, floors, cfg))
+    return cached(cache_dir, f"rooms-{cfg.data_name}{_sized(cfg)}-{split}-{floors}.pkl",
+                  lambda: build_room_maps(split, floors, cfg))
 
 
 def load_or_build_geometry(split: str, floors: int, walks: int, pool, cfg, cache_dir: Path | None) -> dict:
@@ -144,6 +151,14 @@ def load_or_build_geometry(split: str, floors: int, walks: int, pool, cfg, cache
 
 
 def load_or_build_pool(split: str, floors: int, cfg, walks: int, cache_dir: Path | None):
+    """The pool of a split (cached); a configuration whose plan input is not
+    its rasters' size gets the pool of its rasters' size with every plan
+    preprocessed again (data.replan: the same rasters and frames; not cached,
+    half a minute for 6,400 floors)."""
+    if cfg.floorplan.size != cfg.raster_base:
+        base = replace(cfg, floorplan=replace(cfg.floorplan, size=cfg.raster_base), raster_size=0)
+        return replan(load_or_build_pool(split, floors, base, walks, cache_dir), cfg.floorplan.size, cfg,
+                      in_place=True)
     return cached(cache_dir, f"pool-{cfg.data_name}-{split}-{floors}x{walks}.pkl",
                   lambda: build_pool(split, floors, cfg, walks=walks))
 
@@ -282,11 +297,14 @@ def main(argv=None):
     if args.init_bundle:
         from .from_bundle import bundle_config
 
-        cfg, init_manifest = bundle_config(Path(args.init_bundle))
+        bundle_cfg, init_manifest = bundle_config(Path(args.init_bundle))
         init_meta = {"version": init_manifest["version"], "training": init_manifest.get("training")}
-        if cfg.to_dict() != configs.get(args.config).to_dict():
+        # the same configuration, or the same at another plan input size (from_bundle.at_plan_size)
+        grown = replace(cfg, floorplan=replace(cfg.floorplan, size=bundle_cfg.floorplan.size), raster_size=0)
+        if bundle_cfg.to_dict() not in (cfg.to_dict(), grown.to_dict()):
             raise SystemExit(f"--init-bundle: the bundle's configuration is not --config {args.config}'s "
                              f"(evaluate and export rebuild the model from that name)")
+        init_meta["plan_size"] = bundle_cfg.floorplan.size
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(args.cache) if args.cache else None
@@ -303,9 +321,13 @@ def main(argv=None):
     print(f"pools ready in {gen_s:.0f}s: {len(train_pool)} train floors, {len(val_pool)} val floors")
 
     if args.init_bundle:
-        from .from_bundle import model_from_bundle
+        from .from_bundle import at_plan_size, model_from_bundle
 
-        model = model_from_bundle(Path(args.init_bundle)).to(device)
+        model = model_from_bundle(Path(args.init_bundle))
+        if model.cfg.floorplan.size != cfg.floorplan.size:
+            model = at_plan_size(model, cfg.floorplan.size)
+        assert model.cfg == cfg
+        model = model.to(device)
         if args.plan_pretrain:
             raise SystemExit("--plan-pretrain trains a new floorplan encoder; --init-bundle starts from one")
     else:

@@ -3,6 +3,7 @@ augmentation, and the plan ground truth agrees with the world's conventions."""
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from floorloc_trainer import config
@@ -46,10 +47,11 @@ def test_config_token_grids_divide_the_inputs():
             assert enc.size % enc.patch == 0
 
 
-def test_room_map_marks_every_ground_truth_pose_inside_a_room():
+@pytest.mark.parametrize("name", ["tiny", "tiny-plan256"])
+def test_room_map_marks_every_ground_truth_pose_inside_a_room(name):
     from floorloc_trainer import data, world
 
-    cfg = config.tiny()
+    cfg = config.get(name)
     seed = world.split_seeds("val", 1)[0]
     fs = data.make_floor_sample(seed, "val", cfg, walks=1, frames=7)
     rooms = data.room_map(seed, "val", cfg)

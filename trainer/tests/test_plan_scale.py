@@ -4,8 +4,9 @@ import torch
 
 from floorloc_trainer import config
 from floorloc_trainer.model import SLoFT
-from floorloc_trainer.plan_scale import at_plan_size, replan
-from floorloc_trainer.data import FloorSample
+from floorloc_trainer import data, world
+from floorloc_trainer.data import FloorSample, replan
+from floorloc_trainer.from_bundle import at_plan_size
 
 
 def test_the_same_weights_run_at_another_plan_size():
@@ -47,3 +48,21 @@ def test_replan_moves_the_ground_truth_with_the_plan():
     # the raster's pixel (100, 50) in the new input's pixels
     assert np.allclose(out.xy[0, 0], [128.0, 64.0])
     assert out.valid[:128, :].all() and not out.valid[128:, :].any()
+
+
+def test_the_larger_plan_configuration_trains_on_the_smaller_ones_rasters():
+    small, big = config.tiny_yaw_readout(), config.tiny_plan256()
+    seed = world.split_seeds("val", 1)[0]
+    a = data.make_floor_sample(seed, "val", small, walks=1, frames=3)
+    b = data.make_floor_sample(seed, "val", big, walks=1, frames=3)
+    # the same raster and frames, the plan preprocessed at 256
+    assert np.array_equal(a.plan_image, b.plan_image) and np.array_equal(a.frames, b.frames)
+    assert b.plan.shape == (3, 256, 256)
+    [r] = replan([a], 256, big)
+    assert np.array_equal(r.plan, b.plan) and np.array_equal(r.valid, b.valid) and r.scale == b.scale
+    assert np.allclose(r.xy, b.xy, atol=1e-4)
+    # 0.10.0's configuration grown to it is exactly it (evaluate and export rebuild it by name)
+    grown = at_plan_size(SLoFT(small), big.floorplan.size)
+    assert grown.cfg == big and config.name_of(grown.cfg) == "tiny-plan256"
+    # and back at its own size, the configuration it came from
+    assert at_plan_size(grown, small.floorplan.size).cfg == small
