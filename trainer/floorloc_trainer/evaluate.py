@@ -7,7 +7,9 @@ yaw error) for single frames and for 7-frame sequences (the same target
 frames), on all test floors and on the ambiguous ones (a room type repeated),
 beside two baselines (uniform random guess, floorplan centre), and error by
 confidence decile (kappa, the heatmap's peak probability and its mass
-within 2 m of the peak; Spearman also for the 68 % radius).
+within 2 m of the peak; Spearman also for the 68 % radius). `--plan-turns`
+measures test-time rotation: the answers against the plan turned by quarter
+turns, combined (turned_heads).
 """
 from __future__ import annotations
 
@@ -75,8 +77,58 @@ def spread(prob: np.ndarray, pi: int, pj: int, px_per_m: float, radius_m: float 
     return {"peak_mass": float(p[d <= radius_m].sum()), "radius_68_m": float(d[order[k]])}
 
 
+def turn_region(x: np.ndarray, h: int, w: int, k: int) -> np.ndarray:
+    """x [..., S, S] whose content is its top-left h x w region (a letterboxed
+    plan, its valid mask): that region turned by k quarter turns (np.rot90's
+    sense) and placed top-left again, zeros elsewhere."""
+    turned = np.rot90(x[..., :h, :w], k, axes=(-2, -1))
+    out = np.zeros_like(x)
+    out[..., : turned.shape[-2], : turned.shape[-1]] = turned
+    return out
+
+
+def unturn_region(x: np.ndarray, h: int, w: int, k: int, fill: float) -> np.ndarray:
+    """The inverse of turn_region for maps over a turned plan (a heatmap): the
+    top-left region turned back by -k quarter turns into the original's h x w
+    region; `fill` elsewhere."""
+    th, tw = (w, h) if k % 2 else (h, w)
+    out = np.full_like(x, fill)
+    out[..., :h, :w] = np.rot90(x[..., :th, :tw], -k, axes=(-2, -1))
+    return out
+
+
+def turned_heads(model, fs, images: torch.Tensor, turns: tuple[int, ...], tokens: dict) -> tuple:
+    """The fusion heads of `images` against the plan turned by each of
+    `turns` quarter turns (test-time rotation), brought back to the plan's
+    own frame and combined: the heatmap as the mean of the turns' log-softmax
+    over their valid cells (a normalised geometric mean of the
+    distributions), the orientation as the sum of the turns' vectors turned
+    back, the concentration as the mean. tokens: a per-plan cache of the
+    turned plans' tokens."""
+    h, w = int(fs.valid[:, 0].sum()), int(fs.valid[0].sum())
+    n = images.shape[0]
+    logps, orients, kappas = [], [], []
+    for k in turns:
+        if k not in tokens:
+            tokens[k] = model.floorplan_encoder(torch.from_numpy(turn_region(fs.plan, h, w, k).copy())[None])
+        heat, orient, kappa = model.fusion(images, tokens[k].expand(n, -1, -1))
+        valid = turn_region(fs.valid, h, w, k)
+        logit = torch.where(torch.from_numpy(valid), heat[:, 0], torch.tensor(-1e9))
+        lp = torch.log_softmax(logit.flatten(1), dim=1).reshape(logit.shape).numpy()
+        logps.append(unturn_region(lp, h, w, k, -1e9))
+        a = -k * math.pi / 2  # the plan turned by k: its yaw is the plan's + k quarter turns
+        c, s_ = math.cos(a), math.sin(a)
+        o = orient.numpy()
+        orients.append(np.stack([o[:, 0] * c - o[:, 1] * s_, o[:, 0] * s_ + o[:, 1] * c], 1))
+        kappas.append(kappa.numpy())
+    heat = torch.from_numpy(np.mean(logps, axis=0)[:, None].astype(np.float32))
+    return heat, torch.from_numpy(np.sum(orients, axis=0)), torch.from_numpy(np.mean(kappas, axis=0))
+
+
 @torch.no_grad()
-def run(model, pool, cfg, rng: np.random.Generator) -> dict:
+def run(model, pool, cfg, rng: np.random.Generator, turns: tuple[int, ...] = (0,)) -> dict:
+    """turns: the plan's quarter turns whose answers are combined
+    (turned_heads); (0,) is the model as the service runs it."""
     rows = []
     for fs in pool:
         plan_tok = model.floorplan_encoder(torch.from_numpy(fs.plan)[None])
@@ -84,9 +136,14 @@ def run(model, pool, cfg, rng: np.random.Generator) -> dict:
         frames = frames_to_tensor(fs.frames, cfg.image.size, cfg.mean, cfg.std)  # [W, T, 3, S, S]
         w, t = frames.shape[:2]
         tok = model.image_encoder(frames.reshape(w * t, *frames.shape[2:])).reshape(w, t, -1, cfg.dim)
-        single = model.fusion(tok[:, -1], plan_tok.expand(w, -1, -1))
         agg = torch.cat([model.aggregator(tok[i:i + 1]) for i in range(w)])
-        seq = model.fusion(agg, plan_tok.expand(w, -1, -1))
+        if tuple(turns) == (0,):
+            single = model.fusion(tok[:, -1], plan_tok.expand(w, -1, -1))
+            seq = model.fusion(agg, plan_tok.expand(w, -1, -1))
+        else:
+            turned = {0: plan_tok}
+            single = turned_heads(model, fs, tok[:, -1], turns, turned)
+            seq = turned_heads(model, fs, agg, turns, turned)
         valid = torch.from_numpy(fs.valid).flatten()
         h_px, w_px = fs.plan_image.shape[:2]
         for mode, (heat, orient, kappa) in (("single", single), ("sequence", seq)):
@@ -155,6 +212,9 @@ def main(argv=None):
     ap.add_argument("--walks", type=int, default=6, help="7-frame walks per test floor")
     ap.add_argument("--cache", default=".cache")
     ap.add_argument("--out", help="write the JSON here")
+    ap.add_argument("--plan-turns", type=int, default=1, choices=(1, 2, 4),
+                    help="test-time rotation: combine the answers against the plan turned by 0 and 180 deg (2) "
+                         "or by every quarter turn (4); 1: the model alone, as the service runs it")
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)
     if args.threads:
@@ -162,7 +222,9 @@ def main(argv=None):
     model, _ = load_model(args.config, args.checkpoint, 0)
     cfg = model.cfg
     pool = load_or_build_pool("test", args.floors, cfg, args.walks, Path(args.cache) if args.cache else None)
-    res = run(model, pool, cfg, np.random.default_rng(12345))
+    turns = {1: (0,), 2: (0, 2), 4: (0, 1, 2, 3)}[args.plan_turns]
+    res = run(model, pool, cfg, np.random.default_rng(12345), turns)
+    res["plan_turns"] = list(turns)
     res["test_floors"] = len(pool)
     res["ambiguous_floors"] = int(sum(fs.ambiguous for fs in pool))
     text = json.dumps(res, indent=2)
