@@ -80,6 +80,19 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_FOLD_FLOORPLANS", default_value_t = true, action = clap::ArgAction::Set)]
     pub fold_floorplans: bool,
 
+    /// Test-time plan rotation: localize every frame against the floorplan
+    /// turned by 2 (0 and 180 deg) or 4 (every quarter) turns and combine
+    /// the answers, brought back to the plan's own frame (engine/turns.rs).
+    /// On the tiny bundle 0.10.0's test floors (README, "Test-time
+    /// rotation") 4 turns found 2.3-2.4 points more frames within 1 m and
+    /// cut the median error by 12-17 %, for N fusion stages a frame (the
+    /// stage 2.5-2.7 ms alone, 5.7 with 2 turns, 11 with 4 on the AMD EPYC
+    /// host), N floorplan encodes a PutFloorplan and about 2N times the
+    /// memory per cached floorplan. Answers name the model
+    /// `name@version+turnsN`. 1: the model alone.
+    #[arg(long, env = "FLOORLOC_PLAN_TURNS", default_value_t = 1)]
+    pub plan_turns: usize,
+
     /// Frames that may wait for a worker beyond those running. Past it,
     /// requests are refused at once with RESOURCE_EXHAUSTED: a longer queue
     /// only trades refusals for latency. Measured at 10x overload on 2
@@ -237,6 +250,9 @@ impl Config {
         if self.intra_op_threads == 0 {
             return fail("--intra-op-threads must be at least 1");
         }
+        if crate::engine::turns::turns_of(self.plan_turns).is_none() {
+            return fail("--plan-turns must be 1, 2 or 4");
+        }
         if self.workers == Some(0) {
             return fail("--workers must be at least 1");
         }
@@ -316,6 +332,7 @@ mod tests {
         assert_eq!(c.queue_capacity, 2);
         assert_eq!(c.shed_ms, 1000);
         assert_eq!(c.intra_op_threads, 1);
+        assert_eq!(c.plan_turns, 1);
         assert_eq!(c.worker_niceness, 5);
         assert_eq!(c.worker_scheduling, WorkerScheduling::Idle);
         assert_eq!(c.worker_priority(), crate::infer::WorkerPriority::Idle);
@@ -333,6 +350,9 @@ mod tests {
         c.intra_op_threads = 0;
         assert!(c.validate().unwrap_err().to_string().contains("--intra-op-threads"));
         c.intra_op_threads = 1;
+        c.plan_turns = 3;
+        assert!(c.validate().unwrap_err().to_string().contains("--plan-turns"));
+        c.plan_turns = 4;
         c.worker_niceness = -1;
         assert!(c.validate().unwrap_err().to_string().contains("--worker-niceness"));
         c.worker_niceness = 20;

@@ -198,7 +198,16 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
         let pooled = engine.pooled_stage_names();
         tracing::info!(intra_op_threads = threads, stages = ?pooled, sizes = ?sizes, "these stages use the intra-op pool when no other runs");
     }
-    let app = App::new(&config, Arc::new(engine), Arc::new(Metrics::new()))?;
+    let engine: crate::engine::SharedEngine = Arc::new(engine);
+    let engine: crate::engine::SharedEngine = if config.plan_turns > 1 {
+        let turned = crate::engine::turns::PlanTurns::new(engine, config.plan_turns)
+            .map_err(|e| crate::config::ConfigError(format!("--plan-turns: {e}")))?;
+        tracing::info!(plan_turns = config.plan_turns, model = %crate::engine::Engine::spec(&turned).id, "every frame against the turned floorplans");
+        Arc::new(turned)
+    } else {
+        engine
+    };
+    let app = App::new(&config, engine, Arc::new(Metrics::new()))?;
     if config.demo {
         register_demo(&app, &config.demo_dir).await?;
     }

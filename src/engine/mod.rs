@@ -8,6 +8,7 @@ pub mod postprocess;
 pub mod preprocess;
 pub mod resample;
 pub mod tract;
+pub mod turns;
 pub mod vonmises;
 
 use std::any::Any;

@@ -97,38 +97,46 @@ def unturn_region(x: np.ndarray, h: int, w: int, k: int, fill: float) -> np.ndar
     return out
 
 
-def turned_heads(model, fs, images: torch.Tensor, turns: tuple[int, ...], tokens: dict) -> tuple:
+def turned_heads(model, fs, images: torch.Tensor, turns: tuple[int, ...], tokens: dict,
+                 region: str = "square") -> tuple:
     """The fusion heads of `images` against the plan turned by each of
-    `turns` quarter turns (test-time rotation), brought back to the plan's
-    own frame and combined: the heatmap as the mean of the turns' log-softmax
-    over their valid cells (a normalised geometric mean of the
-    distributions), the orientation as the sum of the turns' vectors turned
-    back, the concentration as the mean. tokens: a per-plan cache of the
+    `turns` quarter turns (test-time rotation; the first turn 0): the
+    heatmap is the mean of the turns' log-softmax over their valid cells,
+    each brought back to the plan's own pixels (a normalised geometric mean
+    of the distributions); the orientation and concentration are the
+    unturned plan's (combining the turns' headings measured worse: sequence
+    R@1m30deg 12.3 % against 13.9 with 4 turns). region "square": the whole
+    input square turns, padding and all, as the service does
+    (`--plan-turns`, engine/turns.rs); "plan": only the plan's letterboxed
+    region, which stays at the top left. tokens: a per-plan cache of the
     turned plans' tokens."""
-    h, w = int(fs.valid[:, 0].sum()), int(fs.valid[0].sum())
+    if not turns or turns[0] != 0:
+        raise ValueError(f"turns {turns}: the first must be 0, the plan as given")
+    if region == "square":
+        h = w = fs.valid.shape[0]
+    else:
+        h, w = int(fs.valid[:, 0].sum()), int(fs.valid[0].sum())
     n = images.shape[0]
-    logps, orients, kappas = [], [], []
+    logps, heads = [], None
     for k in turns:
         if k not in tokens:
             tokens[k] = model.floorplan_encoder(torch.from_numpy(turn_region(fs.plan, h, w, k).copy())[None])
         heat, orient, kappa = model.fusion(images, tokens[k].expand(n, -1, -1))
+        heads = heads or (orient, kappa)
+        # each turn's normaliser is a constant shift of its logits: over the valid cells, as the
+        # service's post-processing normalises the combined logits over them
         valid = turn_region(fs.valid, h, w, k)
         logit = torch.where(torch.from_numpy(valid), heat[:, 0], torch.tensor(-1e9))
         lp = torch.log_softmax(logit.flatten(1), dim=1).reshape(logit.shape).numpy()
         logps.append(unturn_region(lp, h, w, k, -1e9))
-        a = -k * math.pi / 2  # the plan turned by k: its yaw is the plan's + k quarter turns
-        c, s_ = math.cos(a), math.sin(a)
-        o = orient.numpy()
-        orients.append(np.stack([o[:, 0] * c - o[:, 1] * s_, o[:, 0] * s_ + o[:, 1] * c], 1))
-        kappas.append(kappa.numpy())
     heat = torch.from_numpy(np.mean(logps, axis=0)[:, None].astype(np.float32))
-    return heat, torch.from_numpy(np.sum(orients, axis=0)), torch.from_numpy(np.mean(kappas, axis=0))
+    return heat, *heads
 
 
 @torch.no_grad()
-def run(model, pool, cfg, rng: np.random.Generator, turns: tuple[int, ...] = (0,)) -> dict:
+def run(model, pool, cfg, rng: np.random.Generator, turns: tuple[int, ...] = (0,), region: str = "square") -> dict:
     """turns: the plan's quarter turns whose answers are combined
-    (turned_heads); (0,) is the model as the service runs it."""
+    (turned_heads, over `region`); (0,) is the model alone."""
     rows = []
     for fs in pool:
         plan_tok = model.floorplan_encoder(torch.from_numpy(fs.plan)[None])
@@ -142,8 +150,8 @@ def run(model, pool, cfg, rng: np.random.Generator, turns: tuple[int, ...] = (0,
             seq = model.fusion(agg, plan_tok.expand(w, -1, -1))
         else:
             turned = {0: plan_tok}
-            single = turned_heads(model, fs, tok[:, -1], turns, turned)
-            seq = turned_heads(model, fs, agg, turns, turned)
+            single = turned_heads(model, fs, tok[:, -1], turns, turned, region)
+            seq = turned_heads(model, fs, agg, turns, turned, region)
         valid = torch.from_numpy(fs.valid).flatten()
         h_px, w_px = fs.plan_image.shape[:2]
         for mode, (heat, orient, kappa) in (("single", single), ("sequence", seq)):
@@ -214,7 +222,9 @@ def main(argv=None):
     ap.add_argument("--out", help="write the JSON here")
     ap.add_argument("--plan-turns", type=int, default=1, choices=(1, 2, 4),
                     help="test-time rotation: combine the answers against the plan turned by 0 and 180 deg (2) "
-                         "or by every quarter turn (4); 1: the model alone, as the service runs it")
+                         "or by every quarter turn (4), as the service's --plan-turns does; 1: the model alone")
+    ap.add_argument("--turn-region", default="square", choices=("square", "plan"),
+                    help="what turns: the whole input square (the service's way) or only the plan's region")
     ap.add_argument("--threads", type=int, default=0)
     args = ap.parse_args(argv)
     if args.threads:
@@ -223,8 +233,8 @@ def main(argv=None):
     cfg = model.cfg
     pool = load_or_build_pool("test", args.floors, cfg, args.walks, Path(args.cache) if args.cache else None)
     turns = {1: (0,), 2: (0, 2), 4: (0, 1, 2, 3)}[args.plan_turns]
-    res = run(model, pool, cfg, np.random.default_rng(12345), turns)
-    res["plan_turns"] = list(turns)
+    res = run(model, pool, cfg, np.random.default_rng(12345), turns, args.turn_region)
+    res["plan_turns"] = {"turns": list(turns), "region": args.turn_region}
     res["test_floors"] = len(pool)
     res["ambiguous_floors"] = int(sum(fs.ambiguous for fs in pool))
     text = json.dumps(res, indent=2)

@@ -51,15 +51,22 @@ def test_a_turned_region_turns_back():
         assert np.array_equal(unturn_region(turned, H, W, k, 0.0), x)
 
 
-@pytest.mark.parametrize("turns", [(0,), (0, 2), (0, 1, 2, 3), (1, 3)])
-def test_every_turn_answers_in_the_plans_own_pixels_and_yaw(turns):
+@pytest.mark.parametrize("region", ["square", "plan"])
+@pytest.mark.parametrize("turns", [(0,), (0, 2), (0, 1, 2, 3), (0, 1), (0, 3)])
+def test_every_turn_answers_in_the_plans_own_pixels_and_yaw(turns, region):
     fs = marked_plan()
-    heat, orient, kappa = turned_heads(Marked(), fs, torch.zeros(2, 1), turns, {})
+    heat, orient, kappa = turned_heads(Marked(), fs, torch.zeros(2, 1), turns, {}, region)
     assert heat.shape == (2, 1, S, S)
     assert divmod(int(heat[0, 0].argmax()), S) == (3, 5)
     assert (heat[:, 0][:, ~torch.from_numpy(fs.valid)] <= -1e8).all()  # nothing outside the plan
     # each turn's log-softmax is normalised, and so is their mean's exp up to the geometric mean's loss
     assert float(torch.exp(heat[0, 0]).sum()) <= 1.0 + 1e-5
+    # the heading is the plan's as given (the first turn's)
     yaw = math.atan2(float(orient[0, 1]), float(orient[0, 0]))
     assert yaw == pytest.approx(math.atan2(-(6 - 2), 9 - 2), abs=1e-5)
     assert float(kappa[0, 0]) == pytest.approx(0.5)
+
+
+def test_the_turns_start_with_the_plan_as_given():
+    with pytest.raises(ValueError):
+        turned_heads(Marked(), marked_plan(), torch.zeros(1, 1), (1, 3), {})
