@@ -86,10 +86,10 @@ pub struct Config {
     /// On the tiny bundle 0.10.0's test floors (README, "Test-time
     /// rotation") 4 turns found 2.3-2.4 points more frames within 1 m and
     /// cut the median error by 12-17 %, for N fusion stages a frame (the
-    /// stage 2.5-2.7 ms alone, 5.7 with 2 turns, 11 with 4 on the AMD EPYC
-    /// host), N floorplan encodes a PutFloorplan and about 2N times the
-    /// memory per cached floorplan. Answers name the model
-    /// `name@version+turnsN`. 1: the model alone.
+    /// stage 2.5-2.7 ms alone, 5.7-6.0 with 2 turns, 9.9-11.6 with 4 on the
+    /// AMD EPYC host), N floorplan encodes a PutFloorplan and about 2.5x /
+    /// 5x the bytes counted per cached floorplan (against --cache-mib).
+    /// Answers name the model `name@version+turnsN`. 1: the model alone.
     #[arg(long, env = "FLOORLOC_PLAN_TURNS", default_value_t = 1)]
     pub plan_turns: usize,
 

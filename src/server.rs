@@ -200,8 +200,8 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     }
     let engine: crate::engine::SharedEngine = Arc::new(engine);
     let engine: crate::engine::SharedEngine = if config.plan_turns > 1 {
-        let turned = crate::engine::turns::PlanTurns::new(engine, config.plan_turns)
-            .map_err(|e| crate::config::ConfigError(format!("--plan-turns: {e}")))?;
+        let turned =
+            crate::engine::turns::PlanTurns::new(engine, config.plan_turns).map_err(crate::config::ConfigError)?;
         tracing::info!(plan_turns = config.plan_turns, model = %crate::engine::Engine::spec(&turned).id, "every frame against the turned floorplans");
         Arc::new(turned)
     } else {

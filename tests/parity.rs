@@ -253,3 +253,50 @@ fn a_floorplan_folded_into_its_own_fusion_plan_answers_as_the_shared_plan() {
     }
     assert_eq!(for_shared.bytes(), floats, "folding off: only the floats");
 }
+
+/// Test-time rotation over the real engine (`--plan-turns`): the answer is
+/// the mean of the turned plans' heatmaps, each turned back, with the heading
+/// of the plan as given; tokens read back from the store (split and folded
+/// again) answer the same and count the same bytes.
+#[test]
+fn the_plan_turns_answer_the_mean_of_the_turned_plans_heatmaps() {
+    use floorloc::engine::turns::{turn_planes, PlanTurns};
+    use floorloc::engine::SharedEngine;
+
+    let fx = Fixtures::load();
+    let inner = engine();
+    let spec = inner.spec().clone();
+    let (w, h, _) = fx.plan();
+    let s = spec.floorplan_size;
+    let plan = Preprocessed { size: s, data: fx.tensor("floorplan_input").1, geometry: Geometry::new(w, h, s) };
+    let turned = PlanTurns::new(inner.clone() as SharedEngine, 4).unwrap();
+    let tokens = turned.encode_floorplan(&plan).unwrap();
+    let read_back = Tokens::new(tokens.rows, tokens.dim, tokens.data().to_vec());
+    turned.prepare_floorplan(&read_back);
+    assert_eq!(read_back.bytes(), tokens.bytes());
+    let by_turn: Vec<Tokens> = (0..4)
+        .map(|k| {
+            let data = turn_planes(&plan.data, 3, s, k);
+            inner.encode_floorplan(&Preprocessed { data, ..plan.clone() }).unwrap()
+        })
+        .collect();
+    let (shape, images) = fx.tensor("image_tokens");
+    for i in 0..shape[0] {
+        let image = Tokens::new(spec.image_tokens, spec.dim, chunk(&images, i, shape[0]));
+        let got = turned.fuse(&[(&image, &tokens)]).unwrap().remove(0);
+        let mut want = vec![0.0f32; s * s];
+        for (k, plan_k) in by_turn.iter().enumerate() {
+            let out = inner.fuse(&[(&image, plan_k)]).unwrap().remove(0);
+            for (m, v) in want.iter_mut().zip(turn_planes(&out.heatmap, 1, s, (4 - k) % 4)) {
+                *m += v / 4.0;
+            }
+            if k == 0 {
+                assert_eq!((got.orientation, got.kappa_raw), (out.orientation, out.kappa_raw), "frame {i}");
+            }
+        }
+        let d = max_abs_diff(&got.heatmap, &want);
+        assert!(d < 1e-4, "frame {i}: heatmap {d}");
+        let again = turned.fuse(&[(&image, &read_back)]).unwrap().remove(0);
+        assert!(max_abs_diff(&again.heatmap, &got.heatmap) < 1e-4, "frame {i}: read back");
+    }
+}

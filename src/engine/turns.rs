@@ -8,9 +8,11 @@
 //! Measured on the tiny bundle 0.10.0's test floors (`python -m
 //! floorloc_trainer.evaluate --plan-turns 4`, which
 //! computes the same): README, "Test-time rotation". It costs N
-//! fusion stages a frame, N floorplan encodes a PutFloorplan and about 2N
-//! times a floorplan's token memory (the turns' tokens, their folded plans,
-//! and the concatenation that is persisted).
+//! fusion stages a frame and N floorplan encodes a PutFloorplan, and a
+//! cached floorplan counts the turns' tokens twice (the concatenation that
+//! is persisted, and each turn's own) plus each turn's folded fusion plan:
+//! about 5x a plain floorplan's bytes with 4 turns, 2.5x with 2 (tiny
+//! bundle: 18.4 and 9.2 MB against 3.7).
 //!
 //! `PlanTurns` wraps any engine: the floorplan's tokens it hands out are the
 //! turns' tokens one after another (what the store persists, and what
@@ -49,11 +51,11 @@ impl PlanTurns {
     pub fn new(inner: SharedEngine, count: usize) -> Result<Self, String> {
         let turns = turns_of(count)
             .filter(|t| t.len() > 1)
-            .ok_or_else(|| format!("plan turns: {count} is not 2 or 4 (1 needs no wrapper)"))?;
+            .ok_or_else(|| format!("--plan-turns: {count} is not 2 or 4 (1 needs no wrapper)"))?;
         let mut spec = inner.spec().clone();
         if spec.heatmap_size != spec.floorplan_size {
             return Err(format!(
-                "plan turns: the heatmap ({}) must cover the floorplan input ({}) cell for pixel",
+                "--plan-turns: the heatmap ({}) must cover the floorplan input ({}) cell for pixel",
                 spec.heatmap_size, spec.floorplan_size
             ));
         }
@@ -68,7 +70,7 @@ impl PlanTurns {
     fn parts<'a>(&self, tokens: &'a Tokens) -> Result<&'a [Tokens], EngineError> {
         let n = self.turns.len();
         let prepared = tokens.prepared(|| {
-            if tokens.rows % n != 0 {
+            if tokens.rows == 0 || tokens.dim == 0 || tokens.rows % n != 0 {
                 return Prepared { value: None, bytes: 0 };
             }
             let rows = tokens.rows / n;
@@ -126,11 +128,23 @@ impl Engine for PlanTurns {
     }
 
     fn encode_floorplan(&self, plan: &Preprocessed) -> Result<Tokens, EngineError> {
+        if plan.size != self.spec.floorplan_size || plan.data.len() != 3 * plan.size * plan.size {
+            return Err(EngineError::Stage {
+                stage: "floorplan_encoder",
+                reason: format!("a {} px floorplan input, expected {} px", plan.size, self.spec.floorplan_size),
+            });
+        }
         let mut parts = Vec::with_capacity(self.turns.len());
         for &k in self.turns {
-            let data = turn_planes(&plan.data, 3, plan.size, k);
-            let turned = Preprocessed { size: plan.size, data, geometry: plan.geometry };
-            parts.push(self.inner.encode_floorplan(&turned)?);
+            let part = if k == 0 {
+                self.inner.encode_floorplan(plan)?
+            } else {
+                let data = turn_planes(&plan.data, 3, plan.size, k);
+                self.inner.encode_floorplan(&Preprocessed { size: plan.size, data, geometry: plan.geometry })?
+            };
+            // what the inner engine prepares ahead of frames, before the bytes are summed
+            self.inner.prepare_floorplan(&part);
+            parts.push(part);
         }
         let (rows, dim) = (parts[0].rows, parts[0].dim);
         let mut all = Vec::with_capacity(parts.len() * rows * dim);
@@ -170,20 +184,35 @@ impl Engine for PlanTurns {
             }
         }
         let outs = self.inner.fuse(&inner_pairs)?;
-        Ok(outs
-            .chunks_exact(n)
+        outs.chunks_exact(n)
             .map(|turned| {
                 let size = turned[0].heatmap_size;
+                if turned.iter().any(|out| out.heatmap_size != size || out.heatmap.len() != size * size) {
+                    return Err(EngineError::Stage { stage: "fusion", reason: "heatmaps of unequal sizes".into() });
+                }
                 let mut heatmap = vec![0.0f32; size * size];
+                let w = 1.0 / n as f32;
                 for (out, &k) in turned.iter().zip(self.turns) {
-                    let back = turn_planes(&out.heatmap, 1, size, 4 - k);
-                    for (h, b) in heatmap.iter_mut().zip(&back) {
-                        *h += b / n as f32;
+                    let back;
+                    let cells = if k == 0 {
+                        &out.heatmap
+                    } else {
+                        back = turn_planes(&out.heatmap, 1, size, 4 - k);
+                        &back
+                    };
+                    for (h, b) in heatmap.iter_mut().zip(cells) {
+                        *h += b * w;
                     }
                 }
-                FusionOutput { heatmap, heatmap_size: size, ..turned[0].clone() }
+                let first = &turned[0];
+                Ok(FusionOutput {
+                    heatmap,
+                    heatmap_size: size,
+                    orientation: first.orientation,
+                    kappa_raw: first.kappa_raw,
+                })
             })
-            .collect())
+            .collect()
     }
 }
 

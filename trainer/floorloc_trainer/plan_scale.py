@@ -34,7 +34,7 @@ def figures(r: dict) -> dict:
     return {k: r[k] for k in keys}
 
 
-ROOM_OUTCOMES = ("true room", "same type", "other type", "no room")
+ROOM_OUTCOMES = ("true room", "same type", "other type", "no room", "truth in no room")
 
 
 @torch.no_grad()
@@ -57,12 +57,14 @@ def room_outcomes(model, pool: list, split: str = "test") -> list[dict]:
             tx, ty = fs.xy[w, -1]
             true = room[min(int(ty), side - 1), min(int(tx), side - 1)]
             got = room[pi, pj]
-            if got == true:
+            if true < 0:  # the ground truth is inside a room by construction; counted if the raster says not
+                outcome = "truth in no room"
+            elif got == true:
                 outcome = "true room"
             elif got < 0:
                 outcome = "no room"
             else:
-                outcome = "same type" if true >= 0 and types[got] == types[true] else "other type"
+                outcome = "same type" if types[got] == types[true] else "other type"
             rows.append({"outcome": outcome, "rooms": len(types),
                          "same_type_rooms": int((types == types[true]).sum()) if true >= 0 else 0,
                          "err_m": float(np.hypot(pj + 0.5 - tx, pi + 0.5 - ty) / fs.scale / fs.ppm)})

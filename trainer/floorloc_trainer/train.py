@@ -146,7 +146,7 @@ def load_or_build_geometry(split: str, floors: int, walks: int, pool, cfg, cache
     from .geometry import build_targets
 
     # "v2": the second format of the ray-cast targets (the world's version is cached()'s prefix)
-    return cached(cache_dir, f"geometry-v2-{cfg.data_name}-{split}-{floors}x{walks}.pkl",
+    return cached(cache_dir, f"geometry-v2-{cfg.data_name}{_sized(cfg)}-{split}-{floors}x{walks}.pkl",
                   lambda: build_targets(split, pool, cfg))
 
 
@@ -275,8 +275,10 @@ def main(argv=None):
                     help="the yaw's losses reach the cells' directions but do not reweight the cells "
                          "(the weights are detached; the answer's function is unchanged; trainer/README.md, "
                          "\"A third round on more floors, from 0.10.0\")")
-    ap.add_argument("--init-bundle", help="start from a bundle's weights (from_bundle.model_from_bundle; its "
-                                          "configuration replaces --config, its folded BatchNorms stay frozen)")
+    ap.add_argument("--init-bundle", help="start from a bundle's weights (from_bundle.model_from_bundle; --config "
+                                          "must be its configuration, or the same at another plan size on the "
+                                          "same rasters, which from_bundle.at_plan_size grows it to; its folded "
+                                          "BatchNorms stay frozen)")
     ap.add_argument("--walls", help="tiny-walls: a trained wall net (floorloc_trainer.walls) instead of "
                                     "training one first (saved as <out>/walls.pt)")
     ap.add_argument("--wall-steps", type=int, default=600, help="tiny-walls: steps of the wall net's training")
@@ -299,11 +301,19 @@ def main(argv=None):
 
         bundle_cfg, init_manifest = bundle_config(Path(args.init_bundle))
         init_meta = {"version": init_manifest["version"], "training": init_manifest.get("training")}
-        # the same configuration, or the same at another plan input size (from_bundle.at_plan_size)
+        # the same configuration, or the same at another plan input size on the same rasters
+        # (from_bundle.at_plan_size grows the weights to it)
         grown = replace(cfg, floorplan=replace(cfg.floorplan, size=bundle_cfg.floorplan.size), raster_size=0)
-        if bundle_cfg.to_dict() not in (cfg.to_dict(), grown.to_dict()):
-            raise SystemExit(f"--init-bundle: the bundle's configuration is not --config {args.config}'s "
-                             f"(evaluate and export rebuild the model from that name)")
+        if bundle_cfg.to_dict() not in (cfg.to_dict(), grown.to_dict()) or bundle_cfg.raster_base != cfg.raster_base:
+            raise SystemExit(f"--init-bundle: the bundle's configuration is not --config {args.config}'s, nor the "
+                             f"same at another plan size on the same rasters (evaluate and export rebuild the "
+                             f"model from that name)")
+        if bundle_cfg.floorplan.size != cfg.floorplan.size and (
+                cfg.floorplan.kind != "cnn" or cfg.floorplan.room_context == "attn" or cfg.geometric
+                or cfg.floorplan.size % (4 * cfg.floorplan.patch)):
+            raise SystemExit(f"--init-bundle: {args.config} cannot grow from a {bundle_cfg.floorplan.size} px plan "
+                             f"(from_bundle.at_plan_size: CNN plan encoders without grids of their own, sizes "
+                             f"a multiple of 4x the token stride)")
         init_meta["plan_size"] = bundle_cfg.floorplan.size
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -326,7 +336,8 @@ def main(argv=None):
         model = model_from_bundle(Path(args.init_bundle))
         if model.cfg.floorplan.size != cfg.floorplan.size:
             model = at_plan_size(model, cfg.floorplan.size)
-        assert model.cfg == cfg
+        if model.cfg != cfg:
+            raise SystemExit(f"--init-bundle: the grown model is not --config {args.config}'s")
         model = model.to(device)
         if args.plan_pretrain:
             raise SystemExit("--plan-pretrain trains a new floorplan encoder; --init-bundle starts from one")

@@ -130,9 +130,9 @@ def main(argv=None):
 
 
 def load_or_build_walls(split: str, floors: int, pool, cfg: ModelConfig, cache_dir) -> np.ndarray:
-    from .train import cached
+    from .train import _sized, cached
 
-    return cached(cache_dir, f"walls-{cfg.data_name}-{split}-{floors}-{cfg.walls_fine}.pkl",
+    return cached(cache_dir, f"walls-{cfg.data_name}{_sized(cfg)}-{split}-{floors}-{cfg.walls_fine}.pkl",
                   lambda: wall_targets(pool, split, cfg))
 
 
