@@ -274,3 +274,48 @@ async fn health_reflection_metrics_and_paging() {
     }
     server.stop().await;
 }
+
+/// `--plan-turns`: the answers name the mode, the turned tokens persist under
+/// it and come back from disk after a restart with the same answer, and a
+/// server without it does not read them (it encodes its own).
+#[tokio::test]
+async fn plan_turns_persist_under_their_own_model_id() {
+    use floorloc::engine::turns::PlanTurns;
+
+    let d = demo();
+    let dir = tempfile::tempdir().unwrap();
+    let turned = || -> SharedEngine { Arc::new(PlanTurns::new(engine(), 2).unwrap()) };
+    let frame0 = || pb::LocalizeRequest {
+        floorplan: fref("demo", "1"),
+        frame: Some(pb::Frame { image: d.frames[0].clone() }),
+        options: None,
+    };
+    let id = format!("{}+turns2", engine().spec().id);
+
+    let server = TestServer::start(data_config(bundle(), dir.path()), turned()).await;
+    wait_serving(&server).await;
+    let r = server.floorplans().await.put_floorplan(put(&d, None)).await.unwrap().into_inner();
+    assert_eq!(r.floorplan.unwrap().model, id);
+    let first = server.localization().await.localize(frame0()).await.unwrap().into_inner();
+    assert_eq!(first.model, id);
+    let p = pose(&first);
+    assert!((0.0..d.width).contains(&p.x_px) && (0.0..d.height).contains(&p.y_px), "{p:?}");
+    server.stop().await;
+
+    // the same mode after a restart: the turns' tokens from disk, the same answer
+    let server = TestServer::start(data_config(bundle(), dir.path()), turned()).await;
+    wait_serving(&server).await;
+    let again = server.localization().await.localize(frame0()).await.unwrap().into_inner();
+    assert_eq!((pose(&again).x_px, pose(&again).y_px, again.model.as_str()), (p.x_px, p.y_px, id.as_str()));
+    assert_eq!(server.metric("floorloc_token_loads_total{source=\"disk\"}").await, 1.0);
+    assert_eq!(server.metric("floorloc_token_loads_total{source=\"encode\"}").await, 0.0);
+    server.stop().await;
+
+    // without turns: those tokens are not this model's, so it encodes its own
+    let server = TestServer::start(data_config(bundle(), dir.path()), engine()).await;
+    wait_serving(&server).await;
+    let plain = server.localization().await.localize(frame0()).await.unwrap().into_inner();
+    assert_eq!(plain.model, engine().spec().id);
+    assert_eq!(server.metric("floorloc_token_loads_total{source=\"encode\"}").await, 1.0);
+    server.stop().await;
+}
