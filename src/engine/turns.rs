@@ -6,8 +6,9 @@
 //! letterbox geometry is not needed.
 //!
 //! Measured on the tiny bundle 0.10.0's test floors (`python -m
-//! floorloc_trainer.evaluate --plan-turns 4`, which
-//! computes the same): README, "Test-time rotation". It costs N
+//! floorloc_trainer.evaluate --config tiny-yaw-readout --checkpoint
+//! ../models/sloft-tiny/weights.pt --plan-turns 4`, which computes the
+//! same): README, "Test-time rotation". It costs N
 //! fusion stages a frame and N floorplan encodes a PutFloorplan, and a
 //! cached floorplan counts the turns' tokens twice (the concatenation that
 //! is persisted, and each turn's own) plus each turn's folded fusion plan:
@@ -99,25 +100,33 @@ fn parts_prepared(parts: Vec<Tokens>) -> Prepared {
     Prepared { value: Some(Arc::new(Parts(parts)) as Arc<dyn Any + Send + Sync>), bytes }
 }
 
+/// For a `size x size` plane turned by `k` quarter turns counter-clockwise
+/// as displayed (numpy's `rot90(x, k)` over the last two axes), calls
+/// `f(to, from)` for every output cell with the input cell it comes from:
+/// output (i, j) is input (j, size-1-i) for one turn. Row-major indices.
+fn for_each_turned(size: usize, k: usize, mut f: impl FnMut(usize, usize)) {
+    let (n, last) = (size as isize, size as isize - 1);
+    // input index of output (i, j) = start + i * down + j * across
+    let (start, down, across) = match k % 4 {
+        0 => (0, n, 1),
+        1 => (last, -1, n),
+        2 => (last * n + last, -n, -1),
+        _ => (last * n, 1, -n),
+    };
+    for i in 0..n {
+        for j in 0..n {
+            f((i * n + j) as usize, (start + i * down + j * across) as usize);
+        }
+    }
+}
+
 /// `channels` square `size x size` planes, row-major, turned by `k` quarter
-/// turns counter-clockwise as displayed (numpy's `rot90(x, k)` over the last
-/// two axes): output pixel (i, j) is input pixel (j, size-1-i) for one turn.
+/// turns (`for_each_turned`).
 pub fn turn_planes(data: &[f32], channels: usize, size: usize, k: usize) -> Vec<f32> {
     assert_eq!(data.len(), channels * size * size, "turn_planes: not {channels} planes of {size}x{size}");
-    let last = size - 1;
     let mut out = vec![0.0; data.len()];
     for (plane_in, plane_out) in data.chunks_exact(size * size).zip(out.chunks_exact_mut(size * size)) {
-        for i in 0..size {
-            for j in 0..size {
-                let (r, c) = match k % 4 {
-                    0 => (i, j),
-                    1 => (j, last - i),
-                    2 => (last - i, last - j),
-                    _ => (last - j, i),
-                };
-                plane_out[i * size + j] = plane_in[r * size + c];
-            }
-        }
+        for_each_turned(size, k, |to, from| plane_out[to] = plane_in[from]);
     }
     out
 }
@@ -193,16 +202,8 @@ impl Engine for PlanTurns {
                 let mut heatmap = vec![0.0f32; size * size];
                 let w = 1.0 / n as f32;
                 for (out, &k) in turned.iter().zip(self.turns) {
-                    let back;
-                    let cells = if k == 0 {
-                        &out.heatmap
-                    } else {
-                        back = turn_planes(&out.heatmap, 1, size, 4 - k);
-                        &back
-                    };
-                    for (h, b) in heatmap.iter_mut().zip(cells) {
-                        *h += b * w;
-                    }
+                    // each turn's map turned back into the plan's own cells, added in place
+                    for_each_turned(size, 4 - k, |to, from| heatmap[to] += out.heatmap[from] * w);
                 }
                 let first = &turned[0];
                 Ok(FusionOutput {

@@ -111,6 +111,15 @@ class ModelConfig:
     @property
     def raster_base(self) -> int:
         return self.raster_size or self.floorplan.size
+
+    def at_plan_size(self, size: int) -> "ModelConfig":
+        """This configuration with the floorplan input at `size` pixels a side,
+        on the same rasters (raster_size 0 where they are the input's own)."""
+        from dataclasses import replace
+
+        rasters = self.raster_base
+        return replace(self, floorplan=replace(self.floorplan, size=size),
+                       raster_size=0 if rasters == size else rasters)
     geo_hidden: int = 128  # hidden width of the view-side depth head
     geo_column: int = 48  # per-image-column features of the view-side depth head
     room_classes: int = 10  # the synthetic world's 9 room types + "no room"

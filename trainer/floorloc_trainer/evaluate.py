@@ -117,12 +117,13 @@ def turned_heads(model, fs, images: torch.Tensor, turns: tuple[int, ...], tokens
     else:
         h, w = int(fs.valid[:, 0].sum()), int(fs.valid[0].sum())
     n = images.shape[0]
-    logps, heads = [], None
+    logps = []
     for k in turns:
         if k not in tokens:
             tokens[k] = model.floorplan_encoder(torch.from_numpy(turn_region(fs.plan, h, w, k).copy())[None])
         heat, orient, kappa = model.fusion(images, tokens[k].expand(n, -1, -1))
-        heads = heads or (orient, kappa)
+        if k == 0:
+            heads = (orient, kappa)
         # each turn's normaliser is a constant shift of its logits: over the valid cells, as the
         # service's post-processing normalises the combined logits over them
         valid = turn_region(fs.valid, h, w, k)

@@ -182,26 +182,31 @@ def model_from_bundle(bundle: Path) -> SLoFT:
     return model.eval()
 
 
+def plan_size_refusal(cfg, size: int) -> str | None:
+    """Why `at_plan_size` cannot move this configuration's weights to a
+    `size` px plan, or None: only CNN plan encoders without grid attention or
+    geometric heads (those have grids of their own), at sizes the context
+    branches can take (they go down twice more by 2 and come back up)."""
+    if cfg.floorplan.kind != "cnn" or cfg.floorplan.room_context == "attn" or cfg.geometric:
+        return f"{cfg.name}: only CNN plan encoders without grid attention or geometric heads"
+    if size % (4 * cfg.floorplan.patch):
+        return f"size {size} is not a multiple of 4x the plan's token stride {cfg.floorplan.patch}"
+    return None
+
+
 def at_plan_size(model: SLoFT, size: int) -> SLoFT:
     """The same weights with the floorplan input at `size` pixels a side
-    (eval mode), on the same rasters (the configuration's raster_size). The
+    (eval mode), on the same rasters (`ModelConfig.at_plan_size`). The
     floorplan encoder is convolutional and runs at any size; its learned
     position grid is resized bilinearly, and the fusion's token grid follows
-    the size. For CNN plan encoders without grid attention or geometric heads
-    (those have grids of their own)."""
-    import dataclasses
-
+    the size (`plan_size_refusal` says which configurations cannot)."""
     import torch.nn.functional as F
 
     cfg = model.cfg
-    if cfg.floorplan.kind != "cnn" or cfg.floorplan.room_context == "attn" or cfg.geometric:
-        raise ValueError(f"{cfg.name}: only CNN plan encoders without grid attention or geometric heads")
-    # the context branches go down twice more by 2 and come back up
-    if size % (4 * cfg.floorplan.patch):
-        raise ValueError(f"size {size} is not a multiple of 4x the plan's token stride {cfg.floorplan.patch}")
-    rasters = cfg.raster_base
-    new_cfg = dataclasses.replace(cfg, floorplan=dataclasses.replace(cfg.floorplan, size=size),
-                                  raster_size=0 if rasters == size else rasters)
+    refusal = plan_size_refusal(cfg, size)
+    if refusal:
+        raise ValueError(refusal)
+    new_cfg = cfg.at_plan_size(size)
     g0, g1 = cfg.floorplan.grid, new_cfg.floorplan.grid
     state = {}
     for key, value in model.state_dict().items():

@@ -15,7 +15,6 @@ import os
 import pickle
 import random
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -156,7 +155,7 @@ def load_or_build_pool(split: str, floors: int, cfg, walks: int, cache_dir: Path
     preprocessed again (data.replan: the same rasters and frames; not cached,
     half a minute for 6,400 floors)."""
     if cfg.floorplan.size != cfg.raster_base:
-        base = replace(cfg, floorplan=replace(cfg.floorplan, size=cfg.raster_base), raster_size=0)
+        base = cfg.at_plan_size(cfg.raster_base)
         return replan(load_or_build_pool(split, floors, base, walks, cache_dir), cfg.floorplan.size, cfg,
                       in_place=True)
     return cached(cache_dir, f"pool-{cfg.data_name}-{split}-{floors}x{walks}.pkl",
@@ -297,23 +296,20 @@ def main(argv=None):
     cfg = configs.get(args.config)
     init_meta = None
     if args.init_bundle:
-        from .from_bundle import bundle_config
+        from .from_bundle import bundle_config, plan_size_refusal
 
         bundle_cfg, init_manifest = bundle_config(Path(args.init_bundle))
         init_meta = {"version": init_manifest["version"], "training": init_manifest.get("training")}
         # the same configuration, or the same at another plan input size on the same rasters
         # (from_bundle.at_plan_size grows the weights to it)
-        grown = replace(cfg, floorplan=replace(cfg.floorplan, size=bundle_cfg.floorplan.size), raster_size=0)
-        if bundle_cfg.to_dict() not in (cfg.to_dict(), grown.to_dict()) or bundle_cfg.raster_base != cfg.raster_base:
+        if bundle_cfg.to_dict() != cfg.at_plan_size(bundle_cfg.floorplan.size).to_dict():
             raise SystemExit(f"--init-bundle: the bundle's configuration is not --config {args.config}'s, nor the "
                              f"same at another plan size on the same rasters (evaluate and export rebuild the "
                              f"model from that name)")
-        if bundle_cfg.floorplan.size != cfg.floorplan.size and (
-                cfg.floorplan.kind != "cnn" or cfg.floorplan.room_context == "attn" or cfg.geometric
-                or cfg.floorplan.size % (4 * cfg.floorplan.patch)):
+        refusal = bundle_cfg.floorplan.size != cfg.floorplan.size and plan_size_refusal(bundle_cfg, cfg.floorplan.size)
+        if refusal:
             raise SystemExit(f"--init-bundle: {args.config} cannot grow from a {bundle_cfg.floorplan.size} px plan "
-                             f"(from_bundle.at_plan_size: CNN plan encoders without grids of their own, sizes "
-                             f"a multiple of 4x the token stride)")
+                             f"(from_bundle.at_plan_size: {refusal})")
         init_meta["plan_size"] = bundle_cfg.floorplan.size
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -80,6 +80,13 @@ impl Engine for Marked {
     }
 }
 
+/// The engine's one answer for one frame against one floorplan's tokens.
+fn answer(engine: &dyn Engine, frame: &Tokens, plan: &Tokens) -> FusionOutput {
+    let mut outs = engine.fuse(&[(frame, plan)]).unwrap();
+    assert_eq!(outs.len(), 1);
+    outs.remove(0)
+}
+
 fn marked_plan() -> Preprocessed {
     let mut data = vec![0.0; 3 * S * S];
     data[3 * S + 5] = 1.0; // the peak: row 3, column 5
@@ -109,7 +116,7 @@ fn every_count_of_turns_answers_in_the_plans_own_pixels_and_yaw() {
     let alone = Marked::shared();
     let frame = Tokens::new(1, 3, vec![0.0; 3]);
     let plan = marked_plan();
-    let [own] = &alone.fuse(&[(&frame, &alone.encode_floorplan(&plan).unwrap())]).unwrap()[..] else { panic!() };
+    let own = answer(alone.as_ref(), &frame, &alone.encode_floorplan(&plan).unwrap());
     for count in [2, 4] {
         let turned = PlanTurns::new(alone.clone(), count).unwrap();
         assert_eq!(turned.spec().id, format!("marked@1+turns{count}"));
@@ -118,7 +125,7 @@ fn every_count_of_turns_answers_in_the_plans_own_pixels_and_yaw() {
         assert!(turned.spec().fits_floorplan(tokens.rows, tokens.dim));
         // the turns' tokens and the concatenation are both held, and counted
         assert!(tokens.bytes() >= 2 * count * S * S * 3 * 4);
-        let [out] = &turned.fuse(&[(&frame, &tokens)]).unwrap()[..] else { panic!() };
+        let out = answer(&turned, &frame, &tokens);
         assert_eq!(out.heatmap_size, S);
         assert_eq!(argmax(out.heatmap.iter().copied()), 3 * S + 5, "{count} turns: the peak cell");
         // every turn agrees here, so the mean is the plan's own heatmap
@@ -130,7 +137,7 @@ fn every_count_of_turns_answers_in_the_plans_own_pixels_and_yaw() {
         // tokens read back from the store answer the same as fresh ones
         let read_back = Tokens::new(tokens.rows, tokens.dim, tokens.data().to_vec());
         turned.prepare_floorplan(&read_back);
-        assert_eq!(turned.fuse(&[(&frame, &read_back)]).unwrap(), vec![out.clone()]);
+        assert_eq!(answer(&turned, &frame, &read_back), out);
     }
 }
 
@@ -152,12 +159,10 @@ fn each_turns_heatmap_comes_back_alone() {
     let marked = Marked::shared();
     let frame = Tokens::new(1, 3, vec![0.0; 3]);
     let plan = marked_plan();
-    let [own] = &marked.fuse(&[(&frame, &marked.encode_floorplan(&plan).unwrap())]).unwrap()[..] else { panic!() };
+    let own = answer(marked.as_ref(), &frame, &marked.encode_floorplan(&plan).unwrap());
     for k in 0..4 {
         let turned = Preprocessed { data: turn_planes(&plan.data, 3, S, k), ..plan.clone() };
-        let [out] = &marked.fuse(&[(&frame, &marked.encode_floorplan(&turned).unwrap())]).unwrap()[..] else {
-            panic!()
-        };
+        let out = answer(marked.as_ref(), &frame, &marked.encode_floorplan(&turned).unwrap());
         assert_eq!(turn_planes(&out.heatmap, 1, S, 4 - k), own.heatmap, "turn {k}: the heatmap back");
     }
 }
