@@ -30,6 +30,11 @@ class EncoderConfig:
     # stride-8 grid
     room_context: str = ""
     room_steps: int = 24
+    # CNN only: pre-LN self-attention blocks over the output tokens (before the final
+    # LayerNorm), each token then sees the whole view; residual branches start at zero, so
+    # blocks added to a trained encoder leave its function as it was (from_bundle.grow)
+    attn_blocks: int = 0
+    attn_heads: int = 4
 
     @property
     def grid(self) -> int:
@@ -249,6 +254,20 @@ def tiny_plan256() -> ModelConfig:
     return replace(t, floorplan=replace(t.floorplan, size=256), raster_size=t.floorplan.size)
 
 
+def tiny_view_attn() -> ModelConfig:
+    """`tiny-yaw-readout` (0.10.0's stages) whose image encoder adds two
+    self-attention blocks over its 16x16 tokens: 0.10.0's view tokens see
+    about half the frame each (three stride-2 stages, two residual blocks),
+    and on the largest test floors the peak lands in another room of the true
+    room's type as often as in the true one. Grown from 0.10.0 with the
+    blocks' residual branches at zero (from_bundle.grow): the same function
+    at step 0."""
+    from dataclasses import replace
+
+    t = tiny_yaw_readout()
+    return replace(t, image=replace(t.image, attn_blocks=2))
+
+
 def tiny_heading() -> ModelConfig:
     """`tiny-pooled-h16` with the heading head (model.HeadingHead): a probe
     (probe_yaw --view tokens --plan tokens) found the heading in the frozen
@@ -282,7 +301,8 @@ def tiny_rooms(kind: str):
 
 
 CONFIGS = {"paper": paper, "tiny": tiny, "tiny-pooled": tiny_pooled, "tiny-pooled-h16": tiny_pooled_h16,
-           "tiny-yaw-readout": tiny_yaw_readout, "tiny-plan256": tiny_plan256, "tiny-heading": tiny_heading,
+           "tiny-yaw-readout": tiny_yaw_readout, "tiny-plan256": tiny_plan256,
+           "tiny-view-attn": tiny_view_attn, "tiny-heading": tiny_heading,
            "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
            "tiny-walls": tiny_walls, "tiny-yawctx": tiny_yaw_context,
            "tiny-spread": tiny_rooms("spread"), "tiny-attn": tiny_rooms("attn")}

@@ -182,6 +182,31 @@ def model_from_bundle(bundle: Path) -> SLoFT:
     return model.eval()
 
 
+def grown_view_attn(cfg, bundle_cfg):
+    """cfg with its image encoder's self-attention blocks as many as bundle_cfg's
+    where it has more: the configuration a bundle must have for `grow` to add them."""
+    from dataclasses import replace
+
+    if cfg.image.attn_blocks <= bundle_cfg.image.attn_blocks:
+        return cfg
+    return replace(cfg, image=replace(cfg.image, attn_blocks=bundle_cfg.image.attn_blocks))
+
+
+def grow(model: SLoFT, cfg) -> SLoFT:
+    """model's weights in the configuration cfg (eval mode), which may add
+    self-attention blocks to the image encoder (`EncoderConfig.attn_blocks`):
+    the new blocks' residual branches start at zero, so the grown model
+    computes what model did. Anything else that differs is refused."""
+    if grown_view_attn(cfg, model.cfg) != model.cfg:
+        raise ValueError(f"{cfg.name}: grow adds image self-attention blocks only")
+    out = SLoFT(cfg)
+    missing, unexpected = out.load_state_dict(model.state_dict(), strict=False)
+    extra = [k for k in missing if not k.startswith("image_encoder.blocks.")]
+    if unexpected or extra:
+        raise ValueError(f"grow: weights left over {unexpected}, missing {extra}")
+    return out.eval()
+
+
 def plan_size_refusal(cfg, size: int) -> str | None:
     """Why `at_plan_size` cannot move this configuration's weights to a
     `size` px plan, or None: only CNN plan encoders without grid attention or

@@ -322,6 +322,9 @@ class CNNEncoder(nn.Module):
         self.attn = GridAttention(cin * 2, cfg.grid // 2) if cfg.room_context == "attn" else None
         self.proj = nn.Conv2d(cin, cfg.dim, 1)
         self.pos = nn.Parameter(torch.randn(1, cfg.tokens, cfg.dim) * 0.02)
+        # residual branches at zero: blocks added to a trained encoder start as the identity
+        self.blocks = nn.ModuleList(SelfBlock(cfg.dim, cfg.attn_heads, 2.0, zero_out=True)
+                                    for _ in range(cfg.attn_blocks))
         self.norm = nn.LayerNorm(cfg.dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -336,8 +339,10 @@ class CNNEncoder(nn.Module):
             f = self.mix(f)
             if self.spread is not None:
                 f = self.spread(f)
-        t = self.proj(f).flatten(2).transpose(1, 2)
-        return self.norm(t + self.pos)
+        t = self.proj(f).flatten(2).transpose(1, 2) + self.pos
+        for blk in self.blocks:
+            t = blk(t)
+        return self.norm(t)
 
 
 def make_encoder(cfg: EncoderConfig, context: bool) -> nn.Module:

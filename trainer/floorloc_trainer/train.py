@@ -296,16 +296,17 @@ def main(argv=None):
     cfg = configs.get(args.config)
     init_meta = None
     if args.init_bundle:
-        from .from_bundle import bundle_config, plan_size_refusal
+        from .from_bundle import bundle_config, grown_view_attn, plan_size_refusal
 
         bundle_cfg, init_manifest = bundle_config(Path(args.init_bundle))
         init_meta = {"version": init_manifest["version"], "training": init_manifest.get("training")}
         # the same configuration, or the same at another plan input size on the same rasters
         # (from_bundle.at_plan_size grows the weights to it)
-        if bundle_cfg.to_dict() != cfg.at_plan_size(bundle_cfg.floorplan.size).to_dict():
+        # or with image self-attention blocks added (from_bundle.grow)
+        if bundle_cfg.to_dict() != grown_view_attn(cfg.at_plan_size(bundle_cfg.floorplan.size), bundle_cfg).to_dict():
             raise SystemExit(f"--init-bundle: the bundle's configuration is not --config {args.config}'s, nor the "
-                             f"same at another plan size on the same rasters (evaluate and export rebuild the "
-                             f"model from that name)")
+                             f"same at another plan size on the same rasters or with image self-attention blocks "
+                             f"added (evaluate and export rebuild the model from that name)")
         refusal = bundle_cfg.floorplan.size != cfg.floorplan.size and plan_size_refusal(bundle_cfg, cfg.floorplan.size)
         if refusal:
             raise SystemExit(f"--init-bundle: {args.config} cannot grow from a {bundle_cfg.floorplan.size} px plan "
@@ -327,11 +328,13 @@ def main(argv=None):
     print(f"pools ready in {gen_s:.0f}s: {len(train_pool)} train floors, {len(val_pool)} val floors")
 
     if args.init_bundle:
-        from .from_bundle import at_plan_size, model_from_bundle
+        from .from_bundle import at_plan_size, grow, model_from_bundle
 
         model = model_from_bundle(Path(args.init_bundle))
         if model.cfg.floorplan.size != cfg.floorplan.size:
             model = at_plan_size(model, cfg.floorplan.size)
+        if model.cfg.image.attn_blocks != cfg.image.attn_blocks:
+            model = grow(model, cfg)
         if model.cfg != cfg:
             raise SystemExit(f"--init-bundle: the grown model is not --config {args.config}'s")
         model = model.to(device)
