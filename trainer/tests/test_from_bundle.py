@@ -66,7 +66,7 @@ def test_rebuilt_model_reproduces_every_stage_of_the_fixtures_and_trains_with_fr
     assert (again - it).abs().max() < 1e-5
 
 
-def test_grown_view_attention_starts_as_the_model_it_grew_from_and_then_learns():
+def test_grown_view_attention_starts_as_the_model_it_grew_from_and_then_learns(same_answers):
     from floorloc_trainer.from_bundle import grow, grown_view_attn
     from floorloc_trainer.model import SLoFT
 
@@ -76,13 +76,7 @@ def test_grown_view_attention_starts_as_the_model_it_grew_from_and_then_learns()
     model = SLoFT(small).eval()
     grown = grow(model, big)
     assert grown.cfg == big and len(grown.image_encoder.blocks) == 2
-    img = torch.randn(2, 3, small.image.size, small.image.size)
-    plan = torch.randn(1, 3, small.floorplan.size, small.floorplan.size)
-    with torch.no_grad():
-        a = model.fusion(model.image_encoder(img), model.floorplan_encoder(plan).expand(2, -1, -1))
-        b = grown.fusion(grown.image_encoder(img), grown.floorplan_encoder(plan).expand(2, -1, -1))
-    for x, y in zip(a, b):
-        assert torch.equal(x, y)
+    img, _ = same_answers(model, grown, small)
     # the blocks are not dead: one step moves the image tokens
     grown.train()
     opt = torch.optim.SGD(grown.image_encoder.blocks.parameters(), lr=1.0)

@@ -9,19 +9,13 @@ from floorloc_trainer.data import FloorSample, replan
 from floorloc_trainer.from_bundle import at_plan_size
 
 
-def test_the_same_weights_run_at_another_plan_size():
+def test_the_same_weights_run_at_another_plan_size(same_answers):
     cfg = config.tiny_yaw_readout()
     torch.manual_seed(0)
     model = SLoFT(cfg).eval()
     same = at_plan_size(model, cfg.floorplan.size)
-    plan = torch.randn(1, 3, cfg.floorplan.size, cfg.floorplan.size)
-    img = torch.randn(2, 3, cfg.image.size, cfg.image.size)
-    with torch.no_grad():
-        a = model.fusion(model.image_encoder(img), model.floorplan_encoder(plan).expand(2, -1, -1))
-        b = same.fusion(same.image_encoder(img), same.floorplan_encoder(plan).expand(2, -1, -1))
     # at its own size nothing changes
-    for x, y in zip(a, b):
-        assert torch.equal(x, y)
+    img, _ = same_answers(model, same, cfg)
     big = at_plan_size(model, cfg.floorplan.size + 64)
     side = cfg.floorplan.size + 64
     with torch.no_grad():
