@@ -97,6 +97,10 @@ fn to_rgb_over_white(image: DynamicImage) -> RgbImage {
 }
 
 #[cfg(test)]
+#[path = "../../tests/common/png.rs"]
+mod claimed_png;
+
+#[cfg(test)]
 mod tests {
     use super::*;
     use image::{Rgba, RgbaImage};
@@ -150,31 +154,7 @@ mod tests {
     #[test]
     fn header_with_huge_dimensions_is_refused_before_decoding() {
         // A valid PNG signature and IHDR claiming 100000 x 100000, no data.
-        let mut bytes = vec![0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a];
-        let mut ihdr = b"IHDR".to_vec();
-        ihdr.extend(100_000u32.to_be_bytes());
-        ihdr.extend(100_000u32.to_be_bytes());
-        ihdr.extend([8, 2, 0, 0, 0]);
-        bytes.extend(13u32.to_be_bytes());
-        bytes.extend(&ihdr);
-        bytes.extend(crc32(&ihdr).to_be_bytes());
-        // An empty IDAT and IEND, so the header parses as a whole PNG's would.
-        for chunk in [&b"IDAT"[..], &b"IEND"[..]] {
-            bytes.extend(0u32.to_be_bytes());
-            bytes.extend(chunk);
-            bytes.extend(crc32(chunk).to_be_bytes());
-        }
+        let bytes = super::claimed_png::png_claiming(100_000);
         assert!(matches!(decode(&bytes, &LIMITS), Err(DecodeError::TooLarge { width: 100_000, .. })));
-    }
-
-    fn crc32(data: &[u8]) -> u32 {
-        let mut crc = 0xffff_ffffu32;
-        for &b in data {
-            crc ^= u32::from(b);
-            for _ in 0..8 {
-                crc = if crc & 1 != 0 { (crc >> 1) ^ 0xedb8_8320 } else { crc >> 1 };
-            }
-        }
-        !crc
     }
 }
