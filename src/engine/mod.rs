@@ -7,6 +7,7 @@ pub mod manifest;
 pub mod postprocess;
 pub mod preprocess;
 pub mod resample;
+pub mod stem;
 pub mod tract;
 pub mod turns;
 pub mod vonmises;

@@ -13,6 +13,7 @@ use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
 use super::manifest::Manifest;
+use super::stem::{self, Stem};
 use super::{Engine, EngineError, FusionOutput, ModelSpec, Prepared, Preprocessed, Tokens};
 
 type Plan = Arc<TypedRunnableModel>;
@@ -152,6 +153,10 @@ pub struct TractEngine {
     spec: ModelSpec,
     floorplan: Stage,
     image: Stage,
+    /// The encoders' first convolutions as matrix products over patches the
+    /// engine gathers (stem.rs); None where a file's stem is another shape.
+    floorplan_stem: Option<Stem>,
+    image_stem: Option<Stem>,
     aggregator: Option<Aggregator>,
     fusion: Stage,
     /// The fusion stage typed (before optimisation), to fold a floorplan's
@@ -193,8 +198,7 @@ impl TractEngine {
     /// that `encode_floorplan` also builds (what the engine benchmark times
     /// against onnxruntime's run of the same file).
     pub fn run_floorplan_stage(&self, plan: &Preprocessed) -> Result<Tokens, EngineError> {
-        let s = self.spec.floorplan_size;
-        let input = tensor(self.floorplan.name, &[1, 3, s, s], &plan.data)?;
+        let input = encoder_input(self.floorplan.name, self.floorplan_stem, self.spec.floorplan_size, &plan.data)?;
         let out = self.floorplan.run(tvec![input])?;
         let (k, c) = (self.spec.floorplan_tokens, self.spec.floorplan_dim);
         tokens(self.floorplan.name, "floorplan_tokens", k, c, out)
@@ -210,18 +214,10 @@ impl TractEngine {
         let (c, sf, si) = (spec.dim, spec.floorplan_size, spec.image_size);
         let (kf, ki, cf) = (spec.floorplan_tokens, spec.image_tokens, spec.floorplan_dim);
         let stages = &manifest.stages;
-        let floorplan = load_stage(
-            "floorplan_encoder",
-            &file(&stages.floorplan_encoder),
-            &[("floorplan", vec![1, 3, sf, sf])],
-            &["floorplan_tokens"],
-        )?;
-        let image = load_stage(
-            "image_encoder",
-            &file(&stages.image_encoder),
-            &[("image", vec![1, 3, si, si])],
-            &["image_tokens"],
-        )?;
+        let (floorplan, floorplan_stem) =
+            load_encoder("floorplan_encoder", &file(&stages.floorplan_encoder), "floorplan", sf, "floorplan_tokens")?;
+        let (image, image_stem) =
+            load_encoder("image_encoder", &file(&stages.image_encoder), "image", si, "image_tokens")?;
         let fusion_path = file(&stages.fusion);
         let fusion_inputs = [("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, cf])];
         let parsed = load_model("fusion", &fusion_path)?;
@@ -238,7 +234,18 @@ impl TractEngine {
         };
         static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
         let id = NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        Ok(TractEngine { spec, floorplan, image, aggregator, fusion, fusion_typed, fusion_bytes, id })
+        Ok(TractEngine {
+            spec,
+            floorplan,
+            image,
+            floorplan_stem,
+            image_stem,
+            aggregator,
+            fusion,
+            fusion_typed,
+            fusion_bytes,
+            id,
+        })
     }
 
     /// Whether each floorplan gets its own fusion plan with its tokens folded
@@ -362,11 +369,11 @@ fn verify_sha256(path: &Path, expected: &str) -> Result<(), EngineError> {
 fn load_model(name: &'static str, path: &Path) -> Result<InferenceModel, EngineError> {
     // The exporter's shape hints name the batch symbolically; the shapes set
     // here (concrete where the service knows them) are the ones that count.
-    tract_onnx::onnx()
-        .with_ignore_value_info(true)
-        .with_ignore_output_shapes(true)
-        .model_for_path(path)
-        .map_err(|e| EngineError::stage(name, e))
+    onnx_loader().model_for_path(path).map_err(|e| EngineError::stage(name, e))
+}
+
+fn onnx_loader() -> tract_onnx::Onnx {
+    tract_onnx::onnx().with_ignore_value_info(true).with_ignore_output_shapes(true)
 }
 
 /// The model's inputs reordered to the order this code feeds them, typed
@@ -444,6 +451,37 @@ fn positions_typed(name: &'static str, model: &TypedModel, wanted: &[&str]) -> R
         .map(|o| model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string())
         .collect();
     named(name, &labels, wanted)
+}
+
+/// An encoder stage whose first convolution, where it is the 3x3 stride-2
+/// stem of the CNN encoders, is rewritten to take the image's patches
+/// (stem.rs); the Stem says so. Other files load as they are.
+fn load_encoder(
+    name: &'static str,
+    path: &Path,
+    input: &str,
+    side: usize,
+    output: &str,
+) -> Result<(Stage, Option<Stem>), EngineError> {
+    let err = |e| EngineError::stage(name, e);
+    let onnx = onnx_loader();
+    let mut proto = onnx.proto_model_for_path(path).map_err(err)?;
+    match stem::rewrite(&mut proto, input, side) {
+        Some(stem) => {
+            let model = onnx.model_for_proto_model(&proto).map_err(err)?;
+            let stage = build_stage(name, model, &dims(&[(input, stem.shape().to_vec())]), &[output])?;
+            Ok((stage, Some(stem)))
+        }
+        None => Ok((load_stage(name, path, &[(input, vec![1, 3, side, side])], &[output])?, None)),
+    }
+}
+
+/// An encoder's input tensor: the image, or its patches where the stem was rewritten.
+fn encoder_input(name: &'static str, stem: Option<Stem>, side: usize, image: &[f32]) -> Result<TValue, EngineError> {
+    match stem {
+        Some(stem) => tensor(name, &stem.shape(), &stem.patches(image)),
+        None => tensor(name, &[1, 3, side, side], image),
+    }
 }
 
 fn load_stage(
@@ -596,12 +634,11 @@ impl Engine for TractEngine {
     }
 
     fn encode_images(&self, frames: &[&Preprocessed]) -> Result<Vec<Tokens>, EngineError> {
-        let s = self.spec.image_size;
         let (k, c) = (self.spec.image_tokens, self.spec.dim);
         frames
             .iter()
             .map(|frame| {
-                let input = tensor(self.image.name, &[1, 3, s, s], &frame.data)?;
+                let input = encoder_input(self.image.name, self.image_stem, self.spec.image_size, &frame.data)?;
                 tokens(self.image.name, "image_tokens", k, c, self.image.run(tvec![input])?)
             })
             .collect()
