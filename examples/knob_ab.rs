@@ -42,11 +42,12 @@ fn main() -> TractResult<()> {
     let (file, shapes) = positional
         .split_first()
         .ok_or_else(|| TractError::msg("usage: FILE.onnx SHAPE [SHAPE ...] --knob NAME=VALUE"))?;
-    let shapes = parse_shapes(shapes)?;
-    let typed = || load_typed(file, &shapes);
-    let base = typed()?.into_optimized()?.into_runnable()?;
+    let given = parse_shapes(shapes)?;
+    let typed = || load_typed(file, &given);
+    let (model, shapes) = typed()?;
+    let base = model.into_optimized()?.into_runnable()?;
     let scope = KnobScope::new(knobs.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
-    let tuned = scope.enter(|| -> TractResult<_> { typed()?.into_optimized()?.into_runnable() })?;
+    let tuned = scope.enter(|| -> TractResult<_> { typed()?.0.into_optimized()?.into_runnable() })?;
     let inputs: TVec<TValue> = shapes
         .iter()
         .enumerate()

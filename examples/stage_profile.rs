@@ -44,13 +44,12 @@ fn main() -> TractResult<()> {
     }
     let (file, shapes) =
         positional.split_first().ok_or_else(|| TractError::msg("usage: FILE.onnx SHAPE [SHAPE ...]"))?;
-    let shapes = parse_shapes(shapes)?;
+    let (mut typed, shapes) = load_typed(file, &parse_shapes(shapes)?)?;
     let values: Vec<Tensor> = shapes
         .iter()
         .enumerate()
         .map(|(i, s)| Tensor::from_shape(s, &noise(s.iter().product(), 7 + i as u64)))
         .collect::<TractResult<_>>()?;
-    let mut typed = load_typed(file, &shapes)?;
     if let Some(ci) = baked {
         // the input becomes a constant of the graph, so tract folds what
         // depends on it alone and packs it once, at optimisation

@@ -58,17 +58,32 @@ pub fn parse_shapes(args: &[String]) -> tract_onnx::prelude::TractResult<Vec<Vec
 }
 
 /// One stage file typed the way floorloc's engine types it: value info and
-/// output shapes ignored, the inputs given concrete shapes.
+/// output shapes ignored, the inputs given concrete shapes, an encoder's stem
+/// rewritten to take patches. Also the shapes the inputs were typed with (an
+/// image's `1x3xSxS` becomes its patches' `1x27xS/2xS/2` where the stem was
+/// rewritten).
 #[allow(dead_code)]
 pub fn load_typed(
     file: &str,
     shapes: &[Vec<usize>],
-) -> tract_onnx::prelude::TractResult<tract_onnx::prelude::TypedModel> {
+) -> tract_onnx::prelude::TractResult<(tract_onnx::prelude::TypedModel, Vec<Vec<usize>>)> {
     use tract_onnx::prelude::*;
-    let mut model =
-        tract_onnx::onnx().with_ignore_value_info(true).with_ignore_output_shapes(true).model_for_path(file)?;
+    let onnx = tract_onnx::onnx().with_ignore_value_info(true).with_ignore_output_shapes(true);
+    let mut proto = onnx.proto_model_for_path(file)?;
+    let mut shapes = shapes.to_vec();
+    // an encoder's stem rewritten as the engine rewrites it (floorloc::engine::stem), the
+    // image's shape given as usual: the profile is of what the engine runs
+    let first_input = proto.graph.as_ref().and_then(|g| g.input.first()).map(|i| i.name.clone());
+    if let (Some([1, 3, h, w]), Some(input)) = (shapes.first().map(Vec::as_slice), first_input) {
+        if h == w {
+            if let Some(stem) = floorloc::engine::stem::rewrite(&mut proto, &input, *h) {
+                shapes[0] = stem.shape().to_vec();
+            }
+        }
+    }
+    let mut model = onnx.model_for_proto_model(&proto)?;
     for (slot, shape) in shapes.iter().enumerate() {
         model.set_input_fact(slot, f32::fact(shape).into())?;
     }
-    model.into_typed()
+    Ok((model.into_typed()?, shapes))
 }
