@@ -27,24 +27,21 @@ fn main() -> TractResult<()> {
         Some(i) => args.get(i + 1).ok_or_else(|| TractError::msg("--reps needs a value"))?.parse()?,
         None => 300,
     };
-    let onnx = tract_onnx::onnx().with_ignore_value_info(true).with_ignore_output_shapes(true);
+    let onnx = floorloc::engine::tract::onnx_loader();
     let optimised = |mut model: InferenceModel, shape: &[usize]| -> TractResult<_> {
         model.set_input_fact(0, f32::fact(shape).into())?;
         model.into_typed()?.into_optimized()?.into_runnable()
     };
     let plain = optimised(onnx.model_for_path(&file)?, &[1, 3, side, side])?;
-    let mut proto = onnx.proto_model_for_path(&file)?;
-    let input = proto.graph.as_ref().and_then(|g| g.input.first()).map(|i| i.name.clone()).unwrap_or_default();
-    let stem = stem::rewrite(&mut proto, &input, side)
-        .ok_or_else(|| TractError::msg("this file's first convolution is not the stem the engine rewrites"))?;
-    let rewritten = optimised(onnx.model_for_proto_model(&proto)?, &stem.shape())?;
+    let (model, stem) = stem::parse(&onnx, file.as_ref(), None, side)?;
+    let stem =
+        stem.ok_or_else(|| TractError::msg("this file's first convolution is not the stem the engine rewrites"))?;
+    let rewritten = optimised(model, &stem.shape())?;
 
     let image = noise(3 * side * side, 7);
     let run_plain =
         || -> TractResult<TVec<TValue>> { plain.run(tvec![Tensor::from_shape(&[1, 3, side, side], &image)?.into()]) };
-    let run_rewritten = || -> TractResult<TVec<TValue>> {
-        rewritten.run(tvec![Tensor::from_shape(&stem.shape(), &stem.patches(&image))?.into()])
-    };
+    let run_rewritten = || -> TractResult<TVec<TValue>> { rewritten.run(tvec![stem.tensor(&image)?.into()]) };
     let (a, b) = (run_plain()?, run_rewritten()?);
     let (a, b) = (a[0].try_as_plain_ram()?, b[0].try_as_plain_ram()?);
     let diff = a.as_slice::<f32>()?.iter().zip(b.as_slice::<f32>()?).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);

@@ -68,20 +68,16 @@ pub fn load_typed(
     shapes: &[Vec<usize>],
 ) -> tract_onnx::prelude::TractResult<(tract_onnx::prelude::TypedModel, Vec<Vec<usize>>)> {
     use tract_onnx::prelude::*;
-    let onnx = tract_onnx::onnx().with_ignore_value_info(true).with_ignore_output_shapes(true);
-    let mut proto = onnx.proto_model_for_path(file)?;
+    let onnx = floorloc::engine::tract::onnx_loader();
     let mut shapes = shapes.to_vec();
-    // an encoder's stem rewritten as the engine rewrites it (floorloc::engine::stem), the
-    // image's shape given as usual: the profile is of what the engine runs
-    let first_input = proto.graph.as_ref().and_then(|g| g.input.first()).map(|i| i.name.clone());
-    if let (Some([1, 3, h, w]), Some(input)) = (shapes.first().map(Vec::as_slice), first_input) {
-        if h == w {
-            if let Some(stem) = floorloc::engine::stem::rewrite(&mut proto, &input, *h) {
-                shapes[0] = stem.shape().to_vec();
-            }
-        }
+    // an encoder's stem rewritten as the engine rewrites it, from the image's usual shape
+    let (mut model, stem) = match shapes.first().map(Vec::as_slice) {
+        Some(&[1, 3, h, w]) if h == w => floorloc::engine::stem::parse(&onnx, file.as_ref(), None, h)?,
+        _ => (onnx.model_for_path(file)?, None),
+    };
+    if let Some(stem) = stem {
+        shapes[0] = stem.shape().to_vec();
     }
-    let mut model = onnx.model_for_proto_model(&proto)?;
     for (slot, shape) in shapes.iter().enumerate() {
         model.set_input_fact(slot, f32::fact(shape).into())?;
     }

@@ -11,7 +11,10 @@
 //! patches itself from the preprocessed image. The same function: each
 //! output is the same 27 products, only their order in the sum may differ.
 
+use std::path::Path;
+
 use tract_onnx::pb;
+use tract_onnx::prelude::*;
 
 /// The geometry of a rewritten stem: the patches it takes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -44,9 +47,24 @@ impl Stem {
     /// `rows x out x out`, zero where a patch reaches over the border (the
     /// convolution's zero padding).
     pub fn patches(&self, image: &[f32]) -> Vec<f32> {
+        let mut out = vec![0.0f32; self.rows() * self.out * self.out];
+        self.patches_into(image, &mut out);
+        out
+    }
+
+    /// The patches as a `shape()` tensor (what the rewritten stage takes),
+    /// gathered straight into it.
+    pub fn tensor(&self, image: &[f32]) -> TractResult<Tensor> {
+        let mut t = Tensor::zero::<f32>(&self.shape())?;
+        self.patches_into(image, t.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?);
+        Ok(t)
+    }
+
+    /// `patches` into `out`, which holds zeros (the border is not written).
+    fn patches_into(&self, image: &[f32], out: &mut [f32]) {
         let (s, n) = (self.side, self.out);
         assert_eq!(image.len(), self.channels * s * s, "image size");
-        let mut out = vec![0.0f32; self.rows() * n * n];
+        assert_eq!(out.len(), self.rows() * n * n, "patches size");
         for c in 0..self.channels {
             let plane = &image[c * s * s..(c + 1) * s * s];
             for ky in 0..KERNEL {
@@ -69,8 +87,30 @@ impl Stem {
                 }
             }
         }
-        out
     }
+}
+
+/// A stage file decoded once and parsed, with its stem rewritten where it is
+/// one (`rewrite`; `input` names the image, None: the file's first input):
+/// the model, and the Stem where the rewrite was made.
+pub fn parse(
+    onnx: &tract_onnx::Onnx,
+    path: &Path,
+    input: Option<&str>,
+    side: usize,
+) -> TractResult<(InferenceModel, Option<Stem>)> {
+    let mut proto = onnx.proto_model_for_path(path)?;
+    let first = || proto.graph.as_ref().and_then(|g| g.input.first()).map(|i| i.name.clone());
+    let stem = match input.map(str::to_string).or_else(first) {
+        Some(name) => rewrite(&mut proto, &name, side),
+        None => None,
+    };
+    // the file's folder, for weights stored beside it (as model_for_path does)
+    let parsed = onnx.parse(&proto, path.parent().and_then(Path::to_str))?;
+    if !parsed.unresolved_inputs.is_empty() {
+        return Err(TractError::msg(format!("could not resolve inputs at top level: {:?}", parsed.unresolved_inputs)));
+    }
+    Ok((parsed.model, stem))
 }
 
 /// Rewrites, in place, the convolution that reads graph input `input` into

@@ -372,7 +372,9 @@ fn load_model(name: &'static str, path: &Path) -> Result<InferenceModel, EngineE
     onnx_loader().model_for_path(path).map_err(|e| EngineError::stage(name, e))
 }
 
-fn onnx_loader() -> tract_onnx::Onnx {
+/// The ONNX loader as the engine configures it: the exporter's value info and
+/// output shapes ignored (the shapes the engine sets are the ones that count).
+pub fn onnx_loader() -> tract_onnx::Onnx {
     tract_onnx::onnx().with_ignore_value_info(true).with_ignore_output_shapes(true)
 }
 
@@ -463,34 +465,18 @@ fn load_encoder(
     side: usize,
     output: &str,
 ) -> Result<(Stage, Option<Stem>), EngineError> {
-    let err = |e| EngineError::stage(name, e);
-    let onnx = onnx_loader();
-    let mut proto = onnx.proto_model_for_path(path).map_err(err)?;
-    match stem::rewrite(&mut proto, input, side) {
-        Some(stem) => {
-            let model = onnx.model_for_proto_model(&proto).map_err(err)?;
-            let stage = build_stage(name, model, &dims(&[(input, stem.shape().to_vec())]), &[output])?;
-            Ok((stage, Some(stem)))
-        }
-        None => Ok((load_stage(name, path, &[(input, vec![1, 3, side, side])], &[output])?, None)),
-    }
+    let (model, stem) =
+        stem::parse(&onnx_loader(), path, Some(input), side).map_err(|e| EngineError::stage(name, e))?;
+    let shape = stem.map_or_else(|| vec![1, 3, side, side], |s| s.shape().to_vec());
+    Ok((build_stage(name, model, &dims(&[(input, shape)]), &[output])?, stem))
 }
 
 /// An encoder's input tensor: the image, or its patches where the stem was rewritten.
 fn encoder_input(name: &'static str, stem: Option<Stem>, side: usize, image: &[f32]) -> Result<TValue, EngineError> {
     match stem {
-        Some(stem) => tensor(name, &stem.shape(), &stem.patches(image)),
+        Some(stem) => Ok(stem.tensor(image).map_err(|e| EngineError::stage(name, e))?.into()),
         None => tensor(name, &[1, 3, side, side], image),
     }
-}
-
-fn load_stage(
-    name: &'static str,
-    path: &Path,
-    inputs: &[(&str, Vec<usize>)],
-    outputs: &[&str],
-) -> Result<Stage, EngineError> {
-    build_stage(name, load_model(name, path)?, &dims(inputs), outputs)
 }
 
 /// A parsed stage typed with `inputs`' shapes (symbolic where a dim is),
