@@ -15,8 +15,6 @@ use floorloc::proto as pb;
 use futures_util::StreamExt;
 use serde_json::Value;
 use sha2::Digest;
-use tonic_health::pb::health_check_response::ServingStatus;
-use tonic_health::pb::health_client::HealthClient;
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -54,18 +52,6 @@ fn demo() -> Demo {
     }
 }
 
-async fn wait_serving(server: &TestServer) {
-    let mut health = HealthClient::new(server.channel().await);
-    let req = tonic_health::pb::HealthCheckRequest { service: String::new() };
-    let mut watch = health.watch(req).await.unwrap().into_inner();
-    while let Some(update) = watch.next().await {
-        if update.unwrap().status == ServingStatus::Serving as i32 {
-            return;
-        }
-    }
-    panic!("health watch ended before SERVING");
-}
-
 fn put(d: &Demo, world: Option<pb::WorldTransform>) -> pb::PutFloorplanRequest {
     pb::PutFloorplanRequest {
         floorplan: fref("demo", "1"),
@@ -84,7 +70,7 @@ async fn register_localize_stream_and_restart_warm() {
     let d = demo();
     let dir = tempfile::tempdir().unwrap();
     let server = TestServer::start(data_config(bundle(), dir.path()), engine()).await;
-    wait_serving(&server).await;
+    server.serving().await;
     let mut fp = server.floorplans().await;
     let mut loc = server.localization().await;
 
@@ -176,7 +162,7 @@ async fn register_localize_stream_and_restart_warm() {
     // Restart on the same data directory: the floorplan is there and its
     // tokens come from disk, not from the encoder.
     let server = TestServer::start(data_config(bundle(), dir.path()), engine()).await;
-    wait_serving(&server).await;
+    server.serving().await;
     let mut fp = server.floorplans().await;
     let mut loc = server.localization().await;
     let list = fp.list_floorplans(pb::ListFloorplansRequest::default()).await.unwrap().into_inner();
@@ -215,7 +201,7 @@ async fn health_reflection_metrics_and_paging() {
     let d = demo();
     let dir = tempfile::tempdir().unwrap();
     let server = TestServer::start(data_config(bundle(), dir.path()), engine()).await;
-    wait_serving(&server).await;
+    server.serving().await;
 
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
@@ -293,7 +279,7 @@ async fn plan_turns_persist_under_their_own_model_id() {
     let id = format!("{}+turns2", engine().spec().id);
 
     let server = TestServer::start(data_config(bundle(), dir.path()), turned()).await;
-    wait_serving(&server).await;
+    server.serving().await;
     let r = server.floorplans().await.put_floorplan(put(&d, None)).await.unwrap().into_inner();
     assert_eq!(r.floorplan.unwrap().model, id);
     let first = server.localization().await.localize(frame0()).await.unwrap().into_inner();
@@ -304,7 +290,7 @@ async fn plan_turns_persist_under_their_own_model_id() {
 
     // the same mode after a restart: the turns' tokens from disk, the same answer
     let server = TestServer::start(data_config(bundle(), dir.path()), turned()).await;
-    wait_serving(&server).await;
+    server.serving().await;
     let again = server.localization().await.localize(frame0()).await.unwrap().into_inner();
     assert_eq!((pose(&again).x_px, pose(&again).y_px, again.model.as_str()), (p.x_px, p.y_px, id.as_str()));
     assert_eq!(server.metric("floorloc_token_loads_total{source=\"disk\"}").await, 1.0);
@@ -313,7 +299,7 @@ async fn plan_turns_persist_under_their_own_model_id() {
 
     // without turns: those tokens are not this model's, so it encodes its own
     let server = TestServer::start(data_config(bundle(), dir.path()), engine()).await;
-    wait_serving(&server).await;
+    server.serving().await;
     let plain = server.localization().await.localize(frame0()).await.unwrap().into_inner();
     assert_eq!(plain.model, engine().spec().id);
     assert_eq!(server.metric("floorloc_token_loads_total{source=\"encode\"}").await, 1.0);

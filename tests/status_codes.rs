@@ -25,7 +25,9 @@ async fn server_shedding(dir: &std::path::Path, shed_ms: u64) -> (TestServer, st
     config.max_frame_mib = 1;
     config.max_frame_side = 4096;
     config.max_frame_megapixels = 4;
-    (TestServer::start(config, engine).await, gate)
+    let server = TestServer::start(config, engine).await;
+    server.serving().await;
+    (server, gate)
 }
 
 fn put(image: Vec<u8>, ppm: f64) -> pb::PutFloorplanRequest {
@@ -159,9 +161,15 @@ async fn a_full_queue_answers_resource_exhausted_at_once() {
     fp.put_floorplan(put(png(64, 64, [9, 9, 9]), 10.0)).await.unwrap();
     let closed = gate.close();
     let mut calls = futures_util::stream::FuturesUnordered::new();
-    for _ in 0..6 {
+    // The first is at the worker before the others are sent: sent together,
+    // the second can reach a queue the worker has not emptied yet on a busy
+    // host, and be refused with the rest.
+    let mut first = server.localization().await;
+    calls.push(tokio::spawn(async move { first.localize(localize(png(16, 16, [5, 5, 5]))).await }));
+    until("the first frame is at the worker", async || gate.inside() == 1).await;
+    for _ in 0..5 {
         let mut loc = server.localization().await;
-        calls.push(async move { loc.localize(localize(png(16, 16, [5, 5, 5]))).await });
+        calls.push(tokio::spawn(async move { loc.localize(localize(png(16, 16, [5, 5, 5]))).await }));
     }
     // Exactly two are admitted (and held at the gate); four are refused
     // while the gate is still closed, so none of them waited. The first
@@ -169,7 +177,7 @@ async fn a_full_queue_answers_resource_exhausted_at_once() {
     // that follows.
     let mut refused = 0;
     while refused < 4 {
-        let err = calls.next().await.unwrap().unwrap_err();
+        let err = calls.next().await.unwrap().unwrap().unwrap_err();
         assert_eq!(err.code(), Code::ResourceExhausted, "{}", err.message());
         assert!(err.message().contains("retry"), "{}", err.message());
         refused += 1;
@@ -179,7 +187,7 @@ async fn a_full_queue_answers_resource_exhausted_at_once() {
     assert!(full >= 1.0 && full + shed >= 4.0, "overloaded {full}, shedding {shed}");
     drop(closed);
     while let Some(done) = calls.next().await {
-        assert_eq!(done.unwrap().into_inner().frames_used, 1);
+        assert_eq!(done.unwrap().unwrap().into_inner().frames_used, 1);
     }
     server.stop().await;
 }
@@ -202,19 +210,23 @@ async fn after_running_full_only_frames_a_worker_can_start_are_taken_for_the_hol
     let mut fp = server.floorplans().await;
     fp.put_floorplan(put(png(64, 64, [9, 9, 9]), 10.0)).await.unwrap();
     let frame = || localize(png(16, 16, [5, 5, 5]));
-    // Run full: one frame at the worker, one queued, the third refused.
+    // Run full: one frame at the worker, one queued, the third refused. Each
+    // sent once the one before is where it should be: sent together, the
+    // second can reach a queue the worker has not emptied yet on a busy host.
     let closed = gate.close();
-    let mut calls = futures_util::stream::FuturesUnordered::new();
-    for _ in 0..3 {
-        let mut loc = server.localization().await;
-        calls.push(async move { loc.localize(frame()).await });
-    }
-    assert_eq!(calls.next().await.unwrap().unwrap_err().code(), Code::ResourceExhausted);
+    let mut first = server.localization().await;
+    let first = tokio::spawn(async move { first.localize(frame()).await });
+    until("the first frame is at the worker", async || gate.inside() == 1).await;
+    let mut second = server.localization().await;
+    let second = tokio::spawn(async move { second.localize(frame()).await });
+    until("the second frame is queued", async || server.metric("floorloc_inference_queue_depth").await == 1.0).await;
+    let mut third = server.localization().await;
+    assert_eq!(third.localize(frame()).await.unwrap_err().code(), Code::ResourceExhausted);
     let ran_full = std::time::Instant::now();
     drop(closed);
-    while let Some(done) = calls.next().await {
-        assert!(done.is_ok());
-    }
+    assert!(first.await.unwrap().is_ok());
+    let s = second.await.unwrap();
+    assert!(s.is_ok(), "{s:?}");
     // Within the hold: with the worker busy, a frame that would wait is refused.
     let closed = gate.close();
     let mut loc = server.localization().await;

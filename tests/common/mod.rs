@@ -5,6 +5,7 @@
 pub mod fake;
 mod png;
 
+#[allow(unused_imports)] // not every test file uses it
 pub use png::png_claiming;
 
 use std::io::Cursor;
@@ -49,6 +50,23 @@ impl TestServer {
 
     pub async fn channel(&self) -> Channel {
         Endpoint::from_shared(format!("http://{}", self.addr)).unwrap().connect().await.unwrap()
+    }
+
+    /// Waits until the health service reports SERVING: the warm-up run on
+    /// blank inputs is over, so the pipeline's places are all free (a test
+    /// counting them that starts before would find one taken).
+    pub async fn serving(&self) {
+        use futures_util::StreamExt;
+        use tonic_health::pb::health_check_response::ServingStatus;
+        let mut health = tonic_health::pb::health_client::HealthClient::new(self.channel().await);
+        let req = tonic_health::pb::HealthCheckRequest { service: String::new() };
+        let mut watch = health.watch(req).await.unwrap().into_inner();
+        while let Some(update) = watch.next().await {
+            if update.unwrap().status == ServingStatus::Serving as i32 {
+                return;
+            }
+        }
+        panic!("health watch ended before SERVING");
     }
 
     pub async fn floorplans(&self) -> FloorplanServiceClient<Channel> {
