@@ -6,7 +6,10 @@
 //! per node, so a graph change can be aimed at what costs and checked
 //! against it.
 //!
-//!     cargo run --release --example stage_profile -- FILE.onnx SHAPE [SHAPE ...] [--reps N] [--top K]
+//!     cargo run --release --example stage_profile -- FILE.onnx SHAPE [SHAPE ...] [--reps N] [--top K] [--direct]
+//!
+//! `--direct`: the 3x3 convolutions replaced as the engine replaces an
+//! encoder's (`floorloc::engine::direct_conv`; without it, tract's own).
 //!
 //! SHAPE is one input's dims joined by `x`, in the file's input order, e.g.
 //! for the tiny aggregator over 7 frames:
@@ -32,12 +35,14 @@ fn main() -> TractResult<()> {
     let mut reps = 20usize;
     let mut top = 25usize;
     let mut baked: Option<usize> = None;
+    let mut direct = false;
     let mut positional = Vec::new();
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
             "--reps" => reps = it.next().ok_or_else(|| TractError::msg("--reps needs a value"))?.parse()?,
             "--const" => baked = Some(it.next().ok_or_else(|| TractError::msg("--const needs a value"))?.parse()?),
+            "--direct" => direct = true,
             "--top" => top = it.next().ok_or_else(|| TractError::msg("--top needs a value"))?.parse()?,
             _ => positional.push(a.clone()),
         }
@@ -45,6 +50,10 @@ fn main() -> TractResult<()> {
     let (file, shapes) =
         positional.split_first().ok_or_else(|| TractError::msg("usage: FILE.onnx SHAPE [SHAPE ...]"))?;
     let (mut typed, shapes) = load_typed(file, &parse_shapes(shapes)?)?;
+    if direct {
+        // the 3x3 convolutions as the engine runs an encoder's (direct_conv.rs)
+        typed = floorloc::engine::direct_conv::rewritten(typed)?;
+    }
     let values: Vec<Tensor> = shapes
         .iter()
         .enumerate()

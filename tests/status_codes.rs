@@ -268,7 +268,8 @@ async fn deadline_exceeded_when_the_answer_cannot_come_in_time() {
     req.set_timeout(Duration::from_millis(20));
     assert!(matches!(loc.localize(req).await.unwrap_err().code(), Code::DeadlineExceeded | Code::Cancelled));
     drop(closed);
-    assert!(loc.localize(localize(png(16, 16, [5, 5, 5]))).await.is_ok());
+    let after = loc.localize(localize(png(16, 16, [5, 5, 5]))).await;
+    assert!(after.is_ok(), "{after:?}");
     assert!(
         server
             .metric("grpc_server_handled_total{grpc_code=\"DeadlineExceeded\",grpc_method=\"Localize\",grpc_service=\"floorloc.v1.LocalizationService\",grpc_type=\"unary\"}")

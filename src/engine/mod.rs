@@ -3,6 +3,7 @@
 //! the heads into a pose. Nothing here knows about tokio or gRPC.
 
 pub mod decode;
+pub mod direct_conv;
 pub mod manifest;
 pub mod postprocess;
 pub mod preprocess;

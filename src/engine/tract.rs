@@ -12,6 +12,7 @@ use sha2::{Digest, Sha256};
 use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
+use super::direct_conv;
 use super::manifest::Manifest;
 use super::stem::{self, Stem};
 use super::{Engine, EngineError, FusionOutput, ModelSpec, Prepared, Preprocessed, Tokens};
@@ -468,7 +469,7 @@ fn load_encoder(
     let (model, stem) =
         stem::parse(&onnx_loader(), path, Some(input), side).map_err(|e| EngineError::stage(name, e))?;
     let shape = stem.map_or_else(|| vec![1, 3, side, side], |s| s.shape().to_vec());
-    Ok((build_stage(name, model, &dims(&[(input, shape)]), &[output])?, stem))
+    Ok((build_stage_with(name, model, &dims(&[(input, shape)]), &[output], true)?, stem))
 }
 
 /// An encoder's input tensor: the image, or its patches where the stem was rewritten.
@@ -483,9 +484,21 @@ fn encoder_input(name: &'static str, stem: Option<Stem>, side: usize, image: &[f
 /// optimised and made runnable.
 fn build_stage(
     name: &'static str,
+    model: InferenceModel,
+    inputs: &[(&str, TVec<TDim>)],
+    outputs: &[&str],
+) -> Result<Stage, EngineError> {
+    build_stage_with(name, model, inputs, outputs, false)
+}
+
+/// `build_stage`, with the 3x3 convolutions run as direct convolutions
+/// (direct_conv.rs) where `direct` and the CPU serves them.
+fn build_stage_with(
+    name: &'static str,
     mut model: InferenceModel,
     inputs: &[(&str, TVec<TDim>)],
     outputs: &[&str],
+    direct: bool,
 ) -> Result<Stage, EngineError> {
     let err = |e| EngineError::stage(name, e);
     order_and_type_inputs(name, &mut model, inputs)?;
@@ -493,6 +506,7 @@ fn build_stage(
     let outputs = positions(name, &model, &output_outlets, outputs)?;
     let typed = model.into_typed().map_err(err)?;
     let count = macs(&typed);
+    let typed = if direct { direct_conv::rewritten(typed).map_err(err)? } else { typed };
     let plan = typed.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
     Ok(Stage::new(name, plan, outputs, count))
 }

@@ -1,0 +1,598 @@
+//! The encoders' 3x3 convolutions as direct convolutions.
+//!
+//! tract runs a convolution as a matrix product behind a lazy im2col: it
+//! packs panels of the patch matrix on the fly and feeds them to its matrix
+//! kernel. On the CNN encoders' 3x3 convolutions that ran at 20-27 G
+//! multiply-adds a second on this host's cores, where a loop of nothing but
+//! FMAs reaches 45. The patch matrix needs no packing at all: for one
+//! kernel tap and one input channel, the inputs of neighbouring output
+//! pixels are neighbouring floats of the (padded) input row. So the engine
+//! replaces, when it loads an encoder, each 3x3, pad-1, stride-1 or -2
+//! convolution of 32-bit floats with this op: the output in tiles of 16
+//! output channels x 6 pixels of a row (8 x 12 for the last 8 channels of
+//! a count not a multiple of 16), the 12 accumulators in registers, each
+//! step one tap of one input channel (the tile's weights for it, packed at
+//! load in the order the loop reads them, times each pixel's input,
+//! broadcast from the padded row). 30-42 G a second; the tiny image encoder
+//! x0.86, the floorplan encoder x0.69 (`examples/conv_ab`). The bundle is
+//! unchanged; the function is the same (each output the same products,
+//! summed in another order).
+//!
+//! Only on x86-64 with AVX2 and FMA; elsewhere tract's convolution stays.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::conv::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::cnn::PaddingSpec;
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+const LANES: usize = 8;
+/// The widest tile: 2 vectors of output channels. (Tiles of 3 vectors x 4
+/// pixels, 12 accumulators too, left one register for the broadcasts and
+/// ran at half the rate.)
+const MAX_VECTORS: usize = 2;
+/// The most pixels of a row a tile holds: an output row must be as wide.
+const MAX_PIXELS: usize = 12;
+
+/// Pixels of a row per tile of `nv` vectors of output channels: 12
+/// accumulators either way, which with the weights and the broadcast input
+/// fit the 16 vector registers.
+const fn pixels(nv: usize) -> usize {
+    match nv {
+        2 => 6,
+        _ => 12,
+    }
+}
+
+/// The output channels cut into tiles: (first channel, vectors), widest first.
+fn tiles(cout: usize) -> Vec<(usize, usize)> {
+    let (mut v, mut oc0, mut out) = (cout / LANES, 0, Vec::new());
+    while v > 0 {
+        let t = v.min(MAX_VECTORS);
+        out.push((oc0, t));
+        oc0 += t * LANES;
+        v -= t;
+    }
+    out
+}
+
+/// Eight weights, aligned for the vector loads (an unaligned 32-byte load
+/// crosses a cache line every other time, and costs two).
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(32))]
+struct Vector([f32; LANES]);
+
+impl Vector {
+    fn floats(v: &[Vector]) -> &[f32] {
+        // SAFETY: Vector is repr(C) over [f32; LANES] with no padding
+        // (32 bytes, align 32), so the slice is that many floats.
+        unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<f32>(), v.len() * LANES) }
+    }
+}
+
+/// A 3x3, pad-1 convolution of an `[n, cin, h, w]` (or `[cin, h, w]`) float tensor, its
+/// weights packed per tile of output channels: for each tile, input
+/// channel-major, then kernel row, then column, then the tile's channels.
+#[derive(Debug, Clone)]
+pub struct DirectConv {
+    pub cin: usize,
+    pub cout: usize,
+    pub stride: usize,
+    pub h: usize,
+    pub w: usize,
+    packed: Arc<Vec<Vector>>,
+    bias: Arc<Vec<f32>>,
+}
+
+/// Equal where the geometry and the weights' bits are (tract compares ops
+/// to merge identical nodes).
+impl PartialEq for DirectConv {
+    fn eq(&self, other: &Self) -> bool {
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        (self.cin, self.cout, self.stride, self.h, self.w) == (other.cin, other.cout, other.stride, other.h, other.w)
+            && bits(Vector::floats(&self.packed)) == bits(Vector::floats(&other.packed))
+            && bits(&self.bias) == bits(&other.bias)
+    }
+}
+
+impl Eq for DirectConv {}
+
+impl DirectConv {
+    /// `weights` `[cout, cin, 3, 3]` (ONNX's order), `bias` `[cout]`.
+    /// None where the shape is not one the kernel serves: `cout` a multiple
+    /// of 8, stride 1 or 2, an output row at least one tile wide.
+    pub fn new(
+        cin: usize,
+        cout: usize,
+        stride: usize,
+        h: usize,
+        w: usize,
+        weights: &[f32],
+        bias: &[f32],
+    ) -> Option<Self> {
+        let op = DirectConv { cin, cout, stride, h, w, packed: Arc::new(Vec::new()), bias: Arc::new(bias.to_vec()) };
+        if cin == 0 || cout == 0 || cout % LANES != 0 || !(1..=2).contains(&stride) || op.out_w() < MAX_PIXELS {
+            return None;
+        }
+        if weights.len() != cout * cin * 9 || bias.len() != cout {
+            return None;
+        }
+        let mut packed = Vec::with_capacity(weights.len() / LANES);
+        for (oc0, nv) in tiles(cout) {
+            let lanes = nv * LANES;
+            for c in 0..cin {
+                for tap in 0..9 {
+                    packed.extend(
+                        (oc0..oc0 + lanes)
+                            .step_by(LANES)
+                            .map(|oc| Vector(std::array::from_fn(|l| weights[((oc + l) * cin + c) * 9 + tap]))),
+                    );
+                }
+            }
+        }
+        Some(DirectConv { packed: Arc::new(packed), ..op })
+    }
+
+    pub fn out_h(&self) -> usize {
+        (self.h - 1) / self.stride + 1
+    }
+
+    pub fn out_w(&self) -> usize {
+        (self.w - 1) / self.stride + 1
+    }
+
+    /// The padded input's row length and plane size.
+    fn padded(&self) -> (usize, usize) {
+        let pw = self.w + 2;
+        (pw, pw * (self.h + 2))
+    }
+
+    /// One image: `input` `[cin, h, w]` into `out` `[cout, out_h, out_w]`.
+    /// `scratch` is reused for the padded copy of the input.
+    pub fn run_image(&self, input: &[f32], out: &mut [f32], scratch: &mut Scratch) {
+        let Scratch { padded: scratch, row } = scratch;
+        let (pw, plane) = self.padded();
+        assert_eq!(input.len(), self.cin * self.h * self.w, "input size");
+        assert_eq!(out.len(), self.cout * self.out_h() * self.out_w(), "output size");
+        scratch.clear();
+        scratch.resize(self.cin * plane, 0.0);
+        for c in 0..self.cin {
+            for y in 0..self.h {
+                let src = &input[(c * self.h + y) * self.w..][..self.w];
+                scratch[c * plane + (y + 1) * pw + 1..][..self.w].copy_from_slice(src);
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: the op is made only where the CPU has AVX2 and FMA
+            // (`available`), and the sizes were checked above.
+            unsafe { avx2::run(self, scratch, out, row) }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (out, row);
+            unreachable!("DirectConv is made only on x86-64");
+        }
+    }
+}
+
+/// Buffers `run_image` reuses from one image to the next: the padded input
+/// and one output row's sums.
+#[derive(Debug, Default)]
+pub struct Scratch {
+    padded: Vec<f32>,
+    row: Vec<f32>,
+}
+
+thread_local! {
+    /// The scratch of the ops run on this thread, kept from run to run: a
+    /// padded input is up to a few hundred KB, which malloc serves with a
+    /// fresh mapping each time, and its first touch of every page faults.
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+}
+
+/// Whether this CPU runs the op.
+pub fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::{pixels, tiles, DirectConv, Vector, LANES};
+
+    /// # Safety
+    /// AVX2 and FMA present; `padded` is the op's padded input, `out` its output.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn run(op: &DirectConv, padded: &[f32], out: &mut [f32], row: &mut Vec<f32>) {
+        match op.stride {
+            1 => unsafe { rows::<1>(op, padded, out, row) },
+            _ => unsafe { rows::<2>(op, padded, out, row) },
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn rows<const S: usize>(op: &DirectConv, padded: &[f32], out: &mut [f32], row: &mut Vec<f32>) {
+        let (pw, plane) = op.padded();
+        let (oh, ow) = (op.out_h(), op.out_w());
+        // each tap's offset in the padded input: read from memory in the
+        // loop, so the compiler cannot see that neighbouring taps share
+        // inputs (keeping those in registers spills the accumulators)
+        let mut taps = [0usize; 9];
+        for (t, o) in taps.iter_mut().enumerate() {
+            *o = (t / 3) * pw + t % 3;
+        }
+        let taps = std::hint::black_box(taps);
+        // per tile of channels, the starts of a row's tiles: where the width
+        // is not a multiple of the tile, the last ends at the row's end and
+        // overlaps the one before (those pixels are computed twice, to the
+        // same sums)
+        let plan: Vec<(usize, usize, Vec<usize>)> = tiles(op.cout)
+            .into_iter()
+            .map(|(oc0, nv)| {
+                let np = pixels(nv);
+                (oc0, nv, (0..ow.div_ceil(np)).map(|t| (t * np).min(ow - np)).collect())
+            })
+            .collect();
+        // one output row's sums, pixel-major ([ow][cout]): the tiles store
+        // their vectors whole, and the row is written out channel by channel
+        // once done (a tile writing its channels' rows of the output directly
+        // writes to rows 4 KB apart, which share the L1 cache's sets)
+        row.clear();
+        row.resize(ow * op.cout, 0.0);
+        let packed = Vector::floats(&op.packed);
+        for oy in 0..oh {
+            for (oc0, nv, starts) in &plan {
+                let (oc0, nv) = (*oc0, *nv);
+                let w = packed[oc0 * op.cin * 9..].as_ptr();
+                let bias = op.bias[oc0..].as_ptr();
+                for &ox in starts {
+                    let sums = row[ox * op.cout + oc0..].as_mut_ptr();
+                    // SAFETY: the tile reads rows S*oy .. S*oy+2 and columns
+                    // S*ox .. S*(ox+np-1)+2 of every padded plane, all inside
+                    // them (out_w and out_h follow from h and w), the packed
+                    // weights and the bias of the tile's channels, and writes
+                    // the sums of its np pixels and 8 nv channels in the row.
+                    unsafe {
+                        let x = padded.as_ptr().add(S * oy * pw + S * ox);
+                        match nv {
+                            2 => tile::<2, 6, S>(w, x, op.cin, plane, &taps, bias, sums, op.cout),
+                            _ => tile::<1, 12, S>(w, x, op.cin, plane, &taps, bias, sums, op.cout),
+                        }
+                    }
+                }
+            }
+            for oc in 0..op.cout {
+                let dst = &mut out[(oc * oh + oy) * ow..][..ow];
+                for (ox, d) in dst.iter_mut().enumerate() {
+                    *d = row[ox * op.cout + oc];
+                }
+            }
+        }
+    }
+
+    /// One tile: `NV` vectors of output channels x `NP` pixels, the
+    /// accumulators in registers from the bias on, summed over the input
+    /// channels and taps, then stored pixel by pixel, `stride` floats apart.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile<const NV: usize, const NP: usize, const S: usize>(
+        w: *const f32,
+        x: *const f32,
+        cin: usize,
+        plane: usize,
+        taps: &[usize; 9],
+        bias: *const f32,
+        sums: *mut f32,
+        stride: usize,
+    ) {
+        unsafe {
+            let mut acc = [[_mm256_setzero_ps(); NV]; NP];
+            for a in acc.iter_mut() {
+                for (v, a) in a.iter_mut().enumerate() {
+                    *a = _mm256_loadu_ps(bias.add(v * LANES));
+                }
+            }
+            let mut w = w;
+            for c in 0..cin {
+                let xc = x.add(c * plane);
+                for &tap in taps {
+                    let mut wv = [_mm256_setzero_ps(); NV];
+                    for (v, wv) in wv.iter_mut().enumerate() {
+                        *wv = _mm256_loadu_ps(w.add(v * LANES));
+                    }
+                    w = w.add(NV * LANES);
+                    let xk = xc.add(tap);
+                    for (p, a) in acc.iter_mut().enumerate() {
+                        let b = _mm256_broadcast_ss(&*xk.add(p * S));
+                        for v in 0..NV {
+                            a[v] = _mm256_fmadd_ps(b, wv[v], a[v]);
+                        }
+                    }
+                }
+            }
+            for (p, a) in acc.iter().enumerate() {
+                for v in 0..NV {
+                    _mm256_storeu_ps(sums.add(p * stride + v * LANES), a[v]);
+                }
+            }
+        }
+    }
+}
+
+impl Op for DirectConv {
+    fn name(&self) -> StaticName {
+        "DirectConv3x3".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!("{} -> {} channels, {}x{}, stride {}", self.cin, self.cout, self.h, self.w, self.stride)])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for DirectConv {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = args_1!(inputs);
+        let shape = input.shape();
+        let (n, image) = match shape {
+            [n, image @ ..] if image.len() == 3 => (*n, image),
+            image => (1, image),
+        };
+        ensure!(image == [self.cin, self.h, self.w], "DirectConv input {shape:?}");
+        let x = input.try_as_plain_ram()?;
+        let x = x.as_slice::<f32>()?;
+        let (oh, ow) = (self.out_h(), self.out_w());
+        // SAFETY: every element is written by run_image (each output
+        // channel's rows and pixels are covered by the tiles).
+        let out_shape = [n, self.cout, oh, ow];
+        let out_shape = &out_shape[4 - shape.len()..];
+        let mut y = unsafe { Tensor::uninitialized::<f32>(out_shape)? };
+        {
+            let mut plain = y.try_as_plain_ram_mut()?;
+            let out = plain.as_slice_mut::<f32>()?;
+            let (isz, osz) = (self.cin * self.h * self.w, self.cout * oh * ow);
+            SCRATCH.with_borrow_mut(|scratch| {
+                for i in 0..n {
+                    self.run_image(&x[i * isz..][..isz], &mut out[i * osz..][..osz], scratch);
+                }
+            });
+        }
+        Ok(tvec!(y.into_tvalue()))
+    }
+}
+
+impl TypedOp for DirectConv {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let image = [self.cout.to_dim(), self.out_h().to_dim(), self.out_w().to_dim()];
+        let shape: TVec<TDim> = match inputs[0].rank() {
+            4 => std::iter::once(inputs[0].shape[0].clone()).chain(image).collect(),
+            _ => image.into_iter().collect(),
+        };
+        Ok(tvec!(f32::fact(shape)))
+    }
+
+    fn cost(&self, inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        let macs = self.cin * 9 * self.cout * self.out_h() * self.out_w();
+        let n = if inputs[0].rank() == 4 { inputs[0].shape[0].clone() } else { 1.to_dim() };
+        Ok(tvec!((Cost::FMA(f32::datum_type()), n * macs)))
+    }
+
+    as_op!();
+}
+
+/// The op for `node` where it is a convolution the kernel serves: 3x3,
+/// explicit padding of 1 on every side, stride 1 or 2, undilated,
+/// ungrouped, NCHW (or CHW) floats of known channels and sides, weights and bias
+/// constants.
+fn for_node(model: &TypedModel, node: &TypedNode) -> TractResult<Option<DirectConv>> {
+    let Some(conv) = node.op_as::<Conv>() else { return Ok(None) };
+    let spec = &conv.pool_spec;
+    let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+    let pad_one = match &spec.padding {
+        PaddingSpec::Explicit(b, a) | PaddingSpec::ExplicitOnnxPool(b, a, _) => {
+            b.iter().chain(a.iter()).all(|&p| p == 1)
+        }
+        _ => false,
+    };
+    let stride = match spec.strides.as_deref() {
+        None => 1,
+        Some([a, b]) if a == b => *a,
+        Some(_) => return Ok(None),
+    };
+    if conv.q_params.is_some()
+        || conv.group != 1
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || !matches!(spec.data_format, DataFormat::NCHW | DataFormat::CHW)
+        || spec.kernel_shape.as_slice() != [3, 3]
+        || !ones(&spec.dilations)
+        || !pad_one
+        || node.inputs.len() != 3
+    {
+        return Ok(None);
+    }
+    let input = model.outlet_fact(node.inputs[0])?;
+    let batched = spec.data_format == DataFormat::NCHW;
+    if input.datum_type != f32::datum_type() || input.rank() != 3 + usize::from(batched) {
+        return Ok(None);
+    }
+    let Some(dims) =
+        input.shape.iter().skip(usize::from(batched)).map(|d| d.to_usize().ok()).collect::<Option<Vec<_>>>()
+    else {
+        return Ok(None);
+    };
+    let (Some(kernel), Some(bias)) =
+        (model.outlet_fact(node.inputs[1])?.konst.clone(), model.outlet_fact(node.inputs[2])?.konst.clone())
+    else {
+        return Ok(None);
+    };
+    let (cin, cout) = (spec.input_channels, spec.output_channels);
+    if kernel.datum_type() != f32::datum_type() || kernel.shape() != [cout, cin, 3, 3] || dims[0] != cin {
+        return Ok(None);
+    }
+    let kernel = kernel.try_as_plain_ram()?;
+    let weights = kernel.as_slice::<f32>()?;
+    let bias = bias.cast_to::<f32>()?;
+    let bias = bias.try_as_plain_ram()?;
+    let bias: Vec<f32> = match bias.as_slice::<f32>()? {
+        [b] => vec![*b; cout],
+        b if b.len() == cout => b.to_vec(),
+        _ => return Ok(None),
+    };
+    Ok(DirectConv::new(cin, cout, stride, dims[1], dims[2], weights, &bias))
+}
+
+/// `model` decluttered (where tract's convolutions have their weights and
+/// bias as constants) with its convolutions replaced (`rewrite`); as it is
+/// where the CPU lacks AVX2 or FMA.
+pub fn rewritten(model: TypedModel) -> TractResult<TypedModel> {
+    if !available() {
+        return Ok(model);
+    }
+    let mut model = model.into_decluttered()?;
+    rewrite(&mut model)?;
+    Ok(model)
+}
+
+/// Replaces every convolution of `model` that `DirectConv` serves; how many
+/// were replaced. Nothing where the CPU lacks AVX2 or FMA.
+pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
+    if !available() {
+        return Ok(0);
+    }
+    let mut count = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        if let Some(op) = for_node(model, node)? {
+            let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
+            patch.apply(model)?;
+            count += 1;
+        }
+    }
+    Ok(count)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The convolution by its definition.
+    fn reference(op: &DirectConv, weights: &[f32], bias: &[f32], x: &[f32]) -> Vec<f32> {
+        let (h, w, s) = (op.h as isize, op.w as isize, op.stride as isize);
+        let (oh, ow) = (op.out_h(), op.out_w());
+        let mut out = vec![0.0f32; op.cout * oh * ow];
+        for oc in 0..op.cout {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut sum = bias[oc] as f64;
+                    for c in 0..op.cin {
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (y, xx) = (oy as isize * s + ky - 1, ox as isize * s + kx - 1);
+                                if (0..h).contains(&y) && (0..w).contains(&xx) {
+                                    let v = x[(c * op.h + y as usize) * op.w + xx as usize];
+                                    sum +=
+                                        (weights[((oc * op.cin + c) * 3 + ky as usize) * 3 + kx as usize] * v) as f64;
+                                }
+                            }
+                        }
+                    }
+                    out[(oc * oh + oy) * ow + ox] = sum as f32;
+                }
+            }
+        }
+        out
+    }
+
+    /// Deterministic values in [-1, 1).
+    fn noise(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn equals_the_convolution_by_its_definition() {
+        if !available() {
+            return;
+        }
+        // stride 1 and 2; tiles of 1 and 2 vectors of channels; widths that
+        // are and are not multiples of the tiles' pixels; not square
+        for (i, &(cin, cout, stride, h, w)) in [
+            (3, 8, 1, 8, 12),
+            (24, 24, 1, 8, 14),
+            (24, 48, 2, 16, 24),
+            (48, 16, 1, 7, 13),
+            (5, 32, 2, 13, 25),
+            (48, 48, 1, 32, 32),
+            (40, 64, 2, 20, 30),
+            (17, 56, 1, 5, 19),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let weights = noise(cout * cin * 9, 3 * i as u64 + 1);
+            let bias = noise(cout, 3 * i as u64 + 2);
+            let x = noise(2 * cin * h * w, 3 * i as u64 + 3);
+            let op = DirectConv::new(cin, cout, stride, h, w, &weights, &bias).expect("served");
+            let out_len = cout * op.out_h() * op.out_w();
+            let mut out = vec![f32::NAN; 2 * out_len];
+            let mut scratch = Scratch::default();
+            for n in 0..2 {
+                let xi = &x[n * cin * h * w..][..cin * h * w];
+                op.run_image(xi, &mut out[n * out_len..][..out_len], &mut scratch);
+                let want = reference(&op, &weights, &bias, xi);
+                let worst =
+                    want.iter().zip(&out[n * out_len..][..out_len]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                assert!(worst < 1e-4 * (cin as f32 * 9.0).sqrt(), "{cin}->{cout} s{stride} {h}x{w}: max diff {worst}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_tiny_image_encoders_3x3_convolutions_are_the_ones_replaced() {
+        if !available() {
+            return;
+        }
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny/image_encoder.onnx");
+        let (mut model, stem) =
+            crate::engine::stem::parse(&crate::engine::tract::onnx_loader(), &path, None, 128).unwrap();
+        model.set_input_fact(0, f32::fact(stem.expect("the stem is rewritten").shape()).into()).unwrap();
+        let typed = rewritten(model.into_typed().unwrap()).unwrap();
+        let count = |f: fn(&TypedNode) -> bool| typed.nodes().iter().filter(|n| f(n)).count();
+        // 24 -> 48 and 48 -> 64 at stride 2, two 48 -> 48 and two 64 -> 64
+        assert_eq!(count(|n| n.op_is::<DirectConv>()), 6);
+        // and none is left to tract (the stem is a 1x1 over its patches since stem.rs)
+        assert_eq!(count(|n| n.op_as::<Conv>().is_some_and(|c| c.pool_spec.kernel_shape.as_slice() == [3, 3])), 0);
+    }
+
+    #[test]
+    fn refuses_what_it_does_not_serve() {
+        let (w, b) = (vec![0.0; 12 * 4 * 9], vec![0.0; 12]);
+        assert!(DirectConv::new(4, 12, 1, 8, 8, &w, &b).is_none(), "12 output channels: not a multiple of 8");
+        let (w, b) = (vec![0.0; 8 * 4 * 9], vec![0.0; 8]);
+        assert!(DirectConv::new(4, 8, 3, 32, 32, &w, &b).is_none(), "stride 3");
+        assert!(DirectConv::new(4, 8, 2, 8, 8, &w, &b).is_none(), "a 4-pixel output row is narrower than a tile");
+        assert!(DirectConv::new(4, 8, 1, 8, 11, &w, &b).is_none(), "an 11-pixel output row too");
+        assert!(DirectConv::new(4, 8, 1, 8, 12, &w, &b).is_some());
+        assert!(DirectConv::new(4, 8, 1, 8, 8, &w[1..], &b).is_none(), "weights of the wrong size");
+    }
+}
