@@ -222,7 +222,7 @@ impl TractEngine {
         let fusion_path = file(&stages.fusion);
         let fusion_inputs = [("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, cf])];
         let parsed = load_model("fusion", &fusion_path)?;
-        let fusion = build_stage("fusion", parsed.clone(), &dims(&fusion_inputs), FUSION_OUTPUTS)?;
+        let fusion = build_stage_with("fusion", parsed.clone(), &dims(&fusion_inputs), FUSION_OUTPUTS, true)?;
         let fusion_bytes = std::fs::metadata(&fusion_path).map_or(0, |m| m.len() as usize);
         let fusion_typed = if folding_pays(fusion_bytes) {
             Some(Arc::new(typed_stage("fusion", parsed, &dims(&fusion_inputs))?))
@@ -294,6 +294,7 @@ impl TractEngine {
         let image = model.input_outlets().map_err(err)?[0];
         model.set_input_outlets(&[image]).map_err(err)?;
         let outputs = positions_typed(name, &model, FUSION_OUTPUTS)?;
+        let model = direct_conv::rewritten(model).map_err(err)?;
         let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
         // the shared fusion stage's size and threads: the fold removes work, it adds none
         let mut stage = Stage::new(name, plan, outputs, self.fusion.macs);
