@@ -9,12 +9,13 @@
 //! pixels are neighbouring floats of the (padded) input row. So the engine
 //! replaces, when it loads an encoder, each 3x3, pad-1, stride-1 or -2
 //! convolution of 32-bit floats with this op: the output in tiles of 16
-//! output channels x 6 pixels of a row (8 x 12 for the last 8 channels of
-//! a count not a multiple of 16), the 12 accumulators in registers, each
+//! output channels x 6 pixels of a row (the rest of the row in a narrower
+//! one; 8 x 12 for the last 8 channels of a count not a multiple of 16),
+//! the 12 accumulators in registers, each
 //! step one tap of one input channel (the tile's weights for it, packed at
 //! load in the order the loop reads them, times each pixel's input,
 //! broadcast from the padded row). 30-42 G a second; the tiny image encoder
-//! x0.86, the floorplan encoder x0.69 (`examples/conv_ab`). The bundle is
+//! x0.74-0.78, the floorplan encoder x0.69 (`examples/conv_ab`). The bundle is
 //! unchanged; the function is the same (each output the same products,
 //! summed in another order).
 //!
@@ -231,15 +232,21 @@ mod avx2 {
             *o = (t / 3) * pw + t % 3;
         }
         let taps = std::hint::black_box(taps);
-        // per tile of channels, the starts of a row's tiles: where the width
-        // is not a multiple of the tile, the last ends at the row's end and
-        // overlaps the one before (those pixels are computed twice, to the
-        // same sums)
-        let plan: Vec<(usize, usize, Vec<usize>)> = tiles(op.cout)
+        // per tile of channels, a row's tiles (start, pixels): of 16 channels,
+        // 6 pixels each and the rest of the row in a narrower one; of 8, 12
+        // pixels each, where the width is not a multiple of 12 the last
+        // ending at the row's end and overlapping the one before (those
+        // pixels computed twice, to the same sums)
+        let plan: Vec<(usize, usize, Vec<(usize, usize)>)> = tiles(op.cout)
             .into_iter()
             .map(|(oc0, nv)| {
                 let np = pixels(nv);
-                (oc0, nv, (0..ow.div_ceil(np)).map(|t| (t * np).min(ow - np)).collect())
+                let row: Vec<(usize, usize)> = if nv == 2 {
+                    (0..ow.div_ceil(np)).map(|t| (t * np, np.min(ow - t * np))).collect()
+                } else {
+                    (0..ow.div_ceil(np)).map(|t| ((t * np).min(ow - np), np)).collect()
+                };
+                (oc0, nv, row)
             })
             .collect();
         // one output row's sums, pixel-major ([ow][cout]): the tiles store
@@ -254,7 +261,7 @@ mod avx2 {
                 let (oc0, nv) = (*oc0, *nv);
                 let w = packed[oc0 * op.cin * 9..].as_ptr();
                 let bias = op.bias[oc0..].as_ptr();
-                for &ox in starts {
+                for &(ox, np) in starts {
                     let sums = row[ox * op.cout + oc0..].as_mut_ptr();
                     // SAFETY: the tile reads rows S*oy .. S*oy+2 and columns
                     // S*ox .. S*(ox+np-1)+2 of every padded plane, all inside
@@ -263,9 +270,15 @@ mod avx2 {
                     // the sums of its np pixels and 8 nv channels in the row.
                     unsafe {
                         let x = padded.as_ptr().add(S * oy * pw + S * ox);
-                        match nv {
-                            2 => tile::<2, 6, S>(w, x, op.cin, plane, &taps, bias, sums, op.cout),
-                            _ => tile::<1, 12, S>(w, x, op.cin, plane, &taps, bias, sums, op.cout),
+                        let args = (w, x, op.cin, plane, &taps, bias, sums, op.cout);
+                        match (nv, np) {
+                            (2, 6) => tile::<2, 6, S>(args),
+                            (2, 5) => tile::<2, 5, S>(args),
+                            (2, 4) => tile::<2, 4, S>(args),
+                            (2, 3) => tile::<2, 3, S>(args),
+                            (2, 2) => tile::<2, 2, S>(args),
+                            (2, _) => tile::<2, 1, S>(args),
+                            _ => tile::<1, 12, S>(args),
                         }
                     }
                 }
@@ -279,21 +292,17 @@ mod avx2 {
         }
     }
 
+    /// A tile's weights, input, input channels, plane size, tap offsets,
+    /// bias, where its sums go and their stride from pixel to pixel.
+    type TileArgs<'a> = (*const f32, *const f32, usize, usize, &'a [usize; 9], *const f32, *mut f32, usize);
+
     /// One tile: `NV` vectors of output channels x `NP` pixels, the
     /// accumulators in registers from the bias on, summed over the input
     /// channels and taps, then stored pixel by pixel, `stride` floats apart.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    #[allow(clippy::too_many_arguments)]
     unsafe fn tile<const NV: usize, const NP: usize, const S: usize>(
-        w: *const f32,
-        x: *const f32,
-        cin: usize,
-        plane: usize,
-        taps: &[usize; 9],
-        bias: *const f32,
-        sums: *mut f32,
-        stride: usize,
+        (w, x, cin, plane, taps, bias, sums, stride): TileArgs,
     ) {
         unsafe {
             let mut acc = [[_mm256_setzero_ps(); NV]; NP];
@@ -535,7 +544,8 @@ mod tests {
             return;
         }
         // stride 1 and 2; tiles of 1 and 2 vectors of channels; widths that
-        // are and are not multiples of the tiles' pixels; not square
+        // are multiples of the tiles' pixels and widths that leave 1 to 5
+        // pixels over; not square
         for (i, &(cin, cout, stride, h, w)) in [
             (3, 8, 1, 8, 12),
             (24, 24, 1, 8, 14),
@@ -545,6 +555,8 @@ mod tests {
             (48, 48, 1, 32, 32),
             (40, 64, 2, 20, 30),
             (17, 56, 1, 5, 19),
+            (8, 16, 1, 6, 16),
+            (8, 16, 1, 6, 17),
         ]
         .iter()
         .enumerate()
