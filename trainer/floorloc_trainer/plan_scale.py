@@ -12,7 +12,10 @@ have grids of their own and are refused. The pool's rasters are 1-3x the
 bundle's input size, so at larger sizes some plans are upsampled. With `--thirds`, single-frame figures per third of the floors by the
 plan's pixels per meter at the bundle's own input size (large floors have
 few pixels per meter); with `--thirds --rooms`, in which room the peak falls
-(the true one, another of the same type, one of another type).
+(the true one, another of the same type, one of another type). With
+`--oracle`, what knowing part of the truth would be worth: the peak kept to
+rooms of the true room's type, of that type and about its floor area, or
+to the true room.
 """
 from __future__ import annotations
 
@@ -71,6 +74,54 @@ def room_outcomes(model, pool: list, split: str = "test") -> list[dict]:
     return rows
 
 
+def peak_within_1m(heat: np.ndarray, allowed: np.ndarray, truth_xy, px_per_m: float) -> bool:
+    """Whether the heatmap's peak among the `allowed` pixels is within 1 m
+    of the truth (x, y in the heatmap's pixels)."""
+    peak = int(np.argmax(np.where(allowed, heat, -np.inf)))
+    pi, pj = divmod(peak, heat.shape[1])
+    return bool(np.hypot(pj + 0.5 - truth_xy[0], pi + 0.5 - truth_xy[1]) / px_per_m <= 1.0)
+
+
+ORACLES = ("model", "true type", "true type, area within x1.25", "true type, area within x1.5",
+           "true type, area within x2", "true room")
+
+
+def oracle_masks(room: np.ndarray, types: np.ndarray, true: int, px_per_m: float) -> dict:
+    """Where the peak may fall if some of the truth were known: anywhere
+    (the model), rooms of the true room's type, those whose floor area is
+    within a factor of the true room's, the true room itself."""
+    safe = room.clip(0)
+    area = np.bincount(room[room >= 0], minlength=len(types)) / px_per_m ** 2
+    same = (room >= 0) & (types[safe] == types[true])
+    ratio = np.abs(np.log(np.maximum(area[safe], 1e-9) / area[true]))
+    return {"model": np.ones(room.shape, bool), "true type": same,
+            **{f"true type, area within x{f}": same & (ratio <= np.log(f)) for f in (1.25, 1.5, 2)},
+            "true room": room == true}
+
+
+@torch.no_grad()
+def oracle_ceilings(model, pool: list, split: str = "test") -> dict:
+    """Single frames' R@1m with the peak taken among the pixels each oracle
+    allows (`oracle_masks`): what knowing the room's type, its size or the
+    room itself would be worth to this model's heatmaps."""
+    cfg = model.cfg
+    hits: dict = {k: [] for k in ORACLES}
+    for fs in pool:
+        room, types = room_index_map(fs.seed, split, cfg)
+        tokens = model.floorplan_encoder(torch.from_numpy(fs.plan)[None])
+        frames = frames_to_tensor(fs.frames[:, -1], cfg.image.size, cfg.mean, cfg.std)
+        heat = model.fusion(model.image_encoder(frames), tokens.expand(frames.shape[0], -1, -1))[0][:, 0].numpy()
+        side = room.shape[0]
+        for w in range(frames.shape[0]):
+            tx, ty = fs.xy[w, -1]
+            true = room[min(int(ty), side - 1), min(int(tx), side - 1)]
+            if true < 0:
+                continue
+            for k, mask in oracle_masks(room, types, true, fs.scale * fs.ppm).items():
+                hits[k].append(peak_within_1m(heat[w], mask & fs.valid, (tx, ty), fs.scale * fs.ppm))
+    return {"frames": len(hits["model"]), **{k: float(np.mean(v)) for k, v in hits.items()}}
+
+
 def room_figures(rows: list[dict]) -> dict:
     within = [r["err_m"] <= 1 for r in rows if r["outcome"] == "true room"]
     return {"frames": len(rows), "rooms_per_floor": float(np.mean([r["rooms"] for r in rows])),
@@ -89,6 +140,9 @@ def main(argv=None):
     ap.add_argument("--thirds", action="store_true", help="single-frame figures per third of the floors by px/m")
     ap.add_argument("--rooms", action="store_true",
                     help="with --thirds: in which room the single frames' peaks fall (room_outcomes)")
+    ap.add_argument("--oracle", action="store_true",
+                    help="single-frame R@1m at the bundle's own size with the peak kept to the true room's "
+                         "type, to rooms of that type and about its area, to the true room (oracle_ceilings)")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--cache", type=Path, default=Path(".cache"))
     args = ap.parse_args(argv)
@@ -97,6 +151,10 @@ def main(argv=None):
     base = model_from_bundle(args.bundle).eval()
     cfg = base.cfg
     pool = load_or_build_pool("test", args.test_floors, cfg, args.test_walks, args.cache)
+    if args.oracle:
+        res = oracle_ceilings(base, pool)
+        print(json.dumps(res), flush=True)
+        return res
     own_ppm = np.array([fs.ppm * fs.scale for fs in pool])
     edges = np.quantile(own_ppm, [0, 1 / 3, 2 / 3, 1])
     results = {}

@@ -60,3 +60,26 @@ def test_the_larger_plan_configuration_trains_on_the_smaller_ones_rasters():
     assert grown.cfg == big and config.name_of(grown.cfg) == "tiny-plan256"
     # and back at its own size, the configuration it came from
     assert at_plan_size(grown, small.floorplan.size).cfg == small
+
+
+def test_the_oracles_keep_the_peak_to_what_they_know():
+    from floorloc_trainer.plan_scale import oracle_masks, peak_within_1m
+    # three rooms side by side on a 10 px/m plan: 0 and 1 kitchens (0 twice 1's size), 2 a bedroom
+    room = np.full((20, 60), -1, np.int64)
+    room[:, 0:20], room[:10, 20:40], room[:, 40:60] = 0, 1, 2
+    types = np.array([3, 3, 5])
+    masks = oracle_masks(room, types, true=1, px_per_m=10.0)
+    assert masks["model"].all()
+    assert np.array_equal(masks["true type"], (room == 0) | (room == 1))
+    # room 0 (4 m^2 against 2) is within x2 of the true room's area but not within x1.5
+    assert np.array_equal(masks["true type, area within x2"], masks["true type"])
+    assert np.array_equal(masks["true type, area within x1.5"], room == 1)
+    assert np.array_equal(masks["true room"], room == 1)
+    # the heatmap peaks in the bedroom, then in the other kitchen, then at the truth
+    heat = np.zeros(room.shape)
+    heat[5, 50], heat[5, 10], heat[5, 30] = 3.0, 2.0, 1.0
+    truth = (30.5, 5.5)
+    assert not peak_within_1m(heat, masks["model"], truth, 10.0)
+    assert not peak_within_1m(heat, masks["true type"], truth, 10.0)
+    assert peak_within_1m(heat, masks["true type, area within x1.5"], truth, 10.0)
+    assert peak_within_1m(heat, masks["true room"], truth, 10.0)
