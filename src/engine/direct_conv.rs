@@ -21,6 +21,7 @@
 //!
 //! Only on x86-64 with AVX2 and FMA; elsewhere tract's convolution stays.
 
+use tract_linalg::multithread::{current_tract_executor, Executor};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, KernelFormat};
@@ -163,19 +164,59 @@ impl DirectConv {
                 scratch[c * plane + (y + 1) * pw + 1..][..self.w].copy_from_slice(src);
             }
         }
+        let oh = self.out_h();
+        let out = Rows(out.as_mut_ptr());
+        let padded = scratch.as_slice();
+        // On the intra-op pool where the engine runs the stage on one (a lone
+        // frame on an idle server), the rows split between its threads; each
+        // part writes its own rows of every output channel.
+        let parts = match current_tract_executor() {
+            Executor::MultiThread(pool) if oh >= 2 * pool.current_num_threads() => Some(pool),
+            _ => None,
+        };
+        match parts {
+            Some(pool) => {
+                let n = pool.current_num_threads();
+                pool.scope(|scope| {
+                    for part in 0..n {
+                        let ys = part * oh / n..(part + 1) * oh / n;
+                        let out = &out;
+                        // SAFETY: as below; the parts' rows do not overlap.
+                        scope.spawn(move |_| unsafe { self.rows_into(padded, out, ys, &mut Vec::new()) });
+                    }
+                });
+            }
+            // SAFETY: `out` holds the op's whole output (checked above), and
+            // `padded` its padded input.
+            None => unsafe { self.rows_into(padded, &out, 0..oh, row) },
+        }
+    }
+
+    /// Output rows `ys` of every channel into `out` from the padded input.
+    ///
+    /// # Safety
+    /// `out` points at the op's whole output, `padded` is its padded input,
+    /// and no other call writes rows `ys` at the same time.
+    unsafe fn rows_into(&self, padded: &[f32], out: &Rows, ys: std::ops::Range<usize>, row: &mut Vec<f32>) {
         #[cfg(target_arch = "x86_64")]
         {
             // SAFETY: the op is made only where the CPU has AVX2 and FMA
-            // (`available`), and the sizes were checked above.
-            unsafe { avx2::run(self, scratch, out, row) }
+            // (`available`); the rest is the caller's.
+            unsafe { avx2::run(self, padded, out.0, ys, row) }
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
-            let _ = (out, row);
+            let _ = (padded, out, ys, row);
             unreachable!("DirectConv is made only on x86-64");
         }
     }
 }
+
+/// The output, written row by row by one or more threads.
+struct Rows(*mut f32);
+
+// SAFETY: the threads given it write disjoint rows (run_image).
+unsafe impl Sync for Rows {}
 
 /// Buffers `run_image` reuses from one image to the next: the padded input
 /// and one output row's sums.
@@ -207,21 +248,28 @@ pub fn available() -> bool {
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::*;
+    use std::ops::Range;
 
     use super::{pixels, tiles, DirectConv, Vector, LANES};
 
     /// # Safety
     /// AVX2 and FMA present; `padded` is the op's padded input, `out` its output.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn run(op: &DirectConv, padded: &[f32], out: &mut [f32], row: &mut Vec<f32>) {
+    pub(super) unsafe fn run(op: &DirectConv, padded: &[f32], out: *mut f32, ys: Range<usize>, row: &mut Vec<f32>) {
         match op.stride {
-            1 => unsafe { rows::<1>(op, padded, out, row) },
-            _ => unsafe { rows::<2>(op, padded, out, row) },
+            1 => unsafe { rows::<1>(op, padded, out, ys, row) },
+            _ => unsafe { rows::<2>(op, padded, out, ys, row) },
         }
     }
 
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn rows<const S: usize>(op: &DirectConv, padded: &[f32], out: &mut [f32], row: &mut Vec<f32>) {
+    unsafe fn rows<const S: usize>(
+        op: &DirectConv,
+        padded: &[f32],
+        out: *mut f32,
+        ys: Range<usize>,
+        row: &mut Vec<f32>,
+    ) {
         let (pw, plane) = op.padded();
         let (oh, ow) = (op.out_h(), op.out_w());
         // each tap's offset in the padded input: read from memory in the
@@ -256,7 +304,7 @@ mod avx2 {
         row.clear();
         row.resize(ow * op.cout, 0.0);
         let packed = Vector::floats(&op.packed);
-        for oy in 0..oh {
+        for oy in ys {
             for (oc0, nv, starts) in &plan {
                 let (oc0, nv) = (*oc0, *nv);
                 let w = packed[oc0 * op.cin * 9..].as_ptr();
@@ -284,7 +332,8 @@ mod avx2 {
                 }
             }
             for oc in 0..op.cout {
-                let dst = &mut out[(oc * oh + oy) * ow..][..ow];
+                // SAFETY: row oy of channel oc, inside the output (the caller's)
+                let dst = unsafe { std::slice::from_raw_parts_mut(out.add((oc * oh + oy) * ow), ow) };
                 for (ox, d) in dst.iter_mut().enumerate() {
                     *d = row[ox * op.cout + oc];
                 }
@@ -576,6 +625,25 @@ mod tests {
                     want.iter().zip(&out[n * out_len..][..out_len]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
                 assert!(worst < 1e-4 * (cin as f32 * 9.0).sqrt(), "{cin}->{cout} s{stride} {h}x{w}: max diff {worst}");
             }
+        }
+    }
+
+    #[test]
+    fn on_the_intra_op_pool_the_rows_split_between_its_threads_to_the_same_sums() {
+        if !available() {
+            return;
+        }
+        use tract_linalg::multithread::multithread_tract_scope;
+        let pool = Executor::multithread(2);
+        for (cin, cout, stride, h, w) in [(24, 40, 1, 9, 14), (16, 32, 2, 17, 30), (8, 16, 1, 3, 12)] {
+            let (weights, bias, x) = (noise(cout * cin * 9, 11), noise(cout, 12), noise(cin * h * w, 13));
+            let op = DirectConv::new(cin, cout, stride, h, w, &weights, &bias).expect("served");
+            let mut alone = vec![f32::NAN; cout * op.out_h() * op.out_w()];
+            op.run_image(&x, &mut alone, &mut Scratch::default());
+            let mut split = vec![f32::NAN; alone.len()];
+            multithread_tract_scope(pool.clone(), || op.run_image(&x, &mut split, &mut Scratch::default()));
+            // each output the same products in the same order, whichever thread sums them
+            assert_eq!(alone, split, "{cin}->{cout} s{stride} {h}x{w}");
         }
     }
 
