@@ -3,9 +3,10 @@
 //! (tract's own Conv), and with them (`floorloc::engine::direct_conv`).
 //! Both with the stem rewritten where the file has one, as the engine does.
 //! Prints how many convolutions were replaced, the medians, their ratio and
-//! the largest difference between the two outputs.
+//! the largest difference between the two outputs. `--threads T`: both run
+//! on a T-thread intra-op pool (what `--intra-op-threads` gives a lone frame).
 //!
-//!     cargo run --release --example conv_ab -- models/sloft-tiny/image_encoder.onnx 128 [--reps N]
+//!     cargo run --release --example conv_ab -- models/sloft-tiny/image_encoder.onnx 128 [--reps N] [--threads T]
 //!     cargo run --release --example conv_ab -- models/sloft-tiny/floorplan_encoder.onnx 192
 
 mod common;
@@ -14,6 +15,7 @@ use std::time::Instant;
 
 use common::{median, noise, tune_heap};
 use floorloc::engine::{direct_conv, stem};
+use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
 fn main() -> TractResult<()> {
@@ -27,6 +29,11 @@ fn main() -> TractResult<()> {
         Some(i) => args.get(i + 1).ok_or_else(|| TractError::msg("--reps needs a value"))?.parse()?,
         None => 300,
     };
+    let threads: usize = match args.iter().position(|a| a == "--threads") {
+        Some(i) => args.get(i + 1).ok_or_else(|| TractError::msg("--threads needs a value"))?.parse()?,
+        None => 1,
+    };
+    let executor = if threads > 1 { Executor::multithread(threads) } else { Executor::SingleThread };
     if !direct_conv::available() {
         return Err(TractError::msg("this CPU lacks AVX2 or FMA: the engine keeps tract's convolutions"));
     }
@@ -48,21 +55,23 @@ fn main() -> TractResult<()> {
             None => Tensor::from_shape(&shape, &image)?.into(),
         })
     };
-    let (a, b) = (plain.run(tvec![input()?])?, direct.run(tvec![input()?])?);
+    let run_plain = |x: TValue| multithread_tract_scope(executor.clone(), || plain.run(tvec![x]));
+    let run_direct = |x: TValue| multithread_tract_scope(executor.clone(), || direct.run(tvec![x]));
+    let (a, b) = (run_plain(input()?)?, run_direct(input()?)?);
     let (a, b) = (a[0].try_as_plain_ram()?, b[0].try_as_plain_ram()?);
     let diff = a.as_slice::<f32>()?.iter().zip(b.as_slice::<f32>()?).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
     let (mut ta, mut tb): (Vec<f64>, Vec<f64>) = (Vec::with_capacity(reps), Vec::with_capacity(reps));
     for _ in 0..reps {
         let t = Instant::now();
-        plain.run(tvec![input()?])?;
+        run_plain(input()?)?;
         ta.push(t.elapsed().as_secs_f64() * 1e3);
         let t = Instant::now();
-        direct.run(tvec![input()?])?;
+        run_direct(input()?)?;
         tb.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let (ma, mb) = (median(ta), median(tb));
     println!(
-        "{file}: {replaced} convolutions direct; tract's Conv {ma:.3} ms, direct {mb:.3} ms (x{:.3}), {reps} alternating runs each; outputs max abs diff {diff:.2e}",
+        "{file}: {replaced} convolutions direct; tract's Conv {ma:.3} ms, direct {mb:.3} ms (x{:.3}), {reps} alternating runs each on {threads} thread(s); outputs max abs diff {diff:.2e}",
         mb / ma
     );
     Ok(())
