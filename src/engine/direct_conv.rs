@@ -38,7 +38,7 @@ const MAX_PIXELS: usize = 12;
 
 /// Pixels of a row per tile of `nv` vectors of output channels: 12
 /// accumulators either way, which with the weights and the broadcast input
-/// fit the 16 vector registers.
+/// fit the 16 vector registers (a row's last tile may be narrower).
 const fn pixels(nv: usize) -> usize {
     match nv {
         2 => 6,
@@ -58,8 +58,8 @@ fn tiles(cout: usize) -> Vec<(usize, usize)> {
     out
 }
 
-/// Eight weights, aligned for the vector loads (an unaligned 32-byte load
-/// crosses a cache line every other time, and costs two).
+/// Eight weights, aligned so that no vector load of the weights crosses a
+/// cache line.
 #[derive(Debug, Clone, Copy)]
 #[repr(C, align(32))]
 struct Vector([f32; LANES]);
@@ -72,9 +72,10 @@ impl Vector {
     }
 }
 
-/// A 3x3, pad-1 convolution of an `[n, cin, h, w]` (or `[cin, h, w]`) float tensor, its
-/// weights packed per tile of output channels: for each tile, input
-/// channel-major, then kernel row, then column, then the tile's channels.
+/// A 3x3, pad-1 convolution of an `[n, cin, h, w]` (or `[cin, h, w]`) float
+/// tensor, its weights packed per tile of output channels: for each tile,
+/// input channel-major, then kernel row, then column, then the tile's
+/// channels.
 #[derive(Debug, Clone)]
 pub struct DirectConv {
     pub cin: usize,
@@ -101,8 +102,9 @@ impl Eq for DirectConv {}
 
 impl DirectConv {
     /// `weights` `[cout, cin, 3, 3]` (ONNX's order), `bias` `[cout]`.
-    /// None where the shape is not one the kernel serves: `cout` a multiple
-    /// of 8, stride 1 or 2, an output row at least one tile wide.
+    /// None where the CPU cannot run the kernel (`available`) or the shape
+    /// is not one it serves: `cout` a multiple of 8, stride 1 or 2, an
+    /// output row at least 12 pixels wide.
     pub fn new(
         cin: usize,
         cout: usize,
@@ -112,6 +114,9 @@ impl DirectConv {
         weights: &[f32],
         bias: &[f32],
     ) -> Option<Self> {
+        if h == 0 || w == 0 || !available() {
+            return None;
+        }
         let op = DirectConv { cin, cout, stride, h, w, packed: Arc::new(Vec::new()), bias: Arc::new(bias.to_vec()) };
         if cin == 0 || cout == 0 || cout % LANES != 0 || !(1..=2).contains(&stride) || op.out_w() < MAX_PIXELS {
             return None;
@@ -672,7 +677,8 @@ mod tests {
         assert!(DirectConv::new(4, 8, 3, 32, 32, &w, &b).is_none(), "stride 3");
         assert!(DirectConv::new(4, 8, 2, 8, 8, &w, &b).is_none(), "a 4-pixel output row is narrower than a tile");
         assert!(DirectConv::new(4, 8, 1, 8, 11, &w, &b).is_none(), "an 11-pixel output row too");
-        assert!(DirectConv::new(4, 8, 1, 8, 12, &w, &b).is_some());
+        assert_eq!(DirectConv::new(4, 8, 1, 8, 12, &w, &b).is_some(), available());
+        assert!(DirectConv::new(4, 8, 1, 0, 12, &w, &b).is_none(), "no rows");
         assert!(DirectConv::new(4, 8, 1, 8, 8, &w[1..], &b).is_none(), "weights of the wrong size");
     }
 }
