@@ -13,7 +13,7 @@ mod common;
 
 use std::time::Instant;
 
-use common::{median, noise, tune_heap};
+use common::{flag, median, noise, tune_heap};
 use floorloc::engine::{direct_conv, stem};
 use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
@@ -25,14 +25,8 @@ fn main() -> TractResult<()> {
         (Some(f), Some(s)) => (f.clone(), s),
         _ => return Err(TractError::msg("usage: conv_ab FILE.onnx SIDE [--reps N]")),
     };
-    let reps = match args.iter().position(|a| a == "--reps") {
-        Some(i) => args.get(i + 1).ok_or_else(|| TractError::msg("--reps needs a value"))?.parse()?,
-        None => 300,
-    };
-    let threads: usize = match args.iter().position(|a| a == "--threads") {
-        Some(i) => args.get(i + 1).ok_or_else(|| TractError::msg("--threads needs a value"))?.parse()?,
-        None => 1,
-    };
+    let reps: usize = flag(&args, "--reps", 300)?;
+    let threads: usize = flag(&args, "--threads", 1)?;
     let executor = if threads > 1 { Executor::multithread(threads) } else { Executor::SingleThread };
     if !direct_conv::available() {
         return Err(TractError::msg("this CPU lacks AVX2 or FMA: the engine keeps tract's convolutions"));

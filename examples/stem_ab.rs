@@ -12,7 +12,7 @@ mod common;
 
 use std::time::Instant;
 
-use common::{median, noise, tune_heap};
+use common::{flag, median, noise, tune_heap};
 use floorloc::engine::stem;
 use tract_onnx::prelude::*;
 
@@ -23,10 +23,7 @@ fn main() -> TractResult<()> {
         (Some(f), Some(s)) => (f.clone(), s),
         _ => return Err(TractError::msg("usage: stem_ab FILE.onnx SIDE [--reps N]")),
     };
-    let reps = match args.iter().position(|a| a == "--reps") {
-        Some(i) => args.get(i + 1).ok_or_else(|| TractError::msg("--reps needs a value"))?.parse()?,
-        None => 300,
-    };
+    let reps: usize = flag(&args, "--reps", 300)?;
     let onnx = floorloc::engine::tract::onnx_loader();
     let optimised = |mut model: InferenceModel, shape: &[usize]| -> TractResult<_> {
         model.set_input_fact(0, f32::fact(shape).into())?;

@@ -15,6 +15,22 @@ pub fn noise(n: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
+/// The value after `--name` in `args`, parsed; `default` when the flag is absent.
+#[allow(dead_code)]
+pub fn flag<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> tract_onnx::prelude::TractResult<T>
+where
+    T::Err: std::fmt::Display,
+{
+    use tract_onnx::prelude::TractError;
+    match args.iter().position(|a| a == name) {
+        None => Ok(default),
+        Some(i) => {
+            let v = args.get(i + 1).ok_or_else(|| TractError::msg(format!("{name} needs a value")))?;
+            v.parse().map_err(|e| TractError::msg(format!("{name} {v}: {e}")))
+        }
+    }
+}
+
 /// The stepwise runs of the two stage tools allocate every node's output
 /// afresh, and with glibc malloc's default thresholds those blocks (100-800
 /// KB) were mapped and faulted in again on each run: the tiny image

@@ -529,6 +529,19 @@ pub fn rewritten(model: TypedModel) -> TractResult<TypedModel> {
     Ok(model)
 }
 
+/// `model` optimised with its convolutions replaced: decluttered once, the
+/// rewrite, then tract's optimisation (`into_optimized` would declutter the
+/// graph a second time). The engine's way for every stage it rewrites, at
+/// start-up and for each folded floorplan.
+pub fn optimized(model: TypedModel) -> TractResult<TypedModel> {
+    if !available() {
+        return model.into_optimized();
+    }
+    let mut model = rewritten(model)?;
+    model.optimize()?;
+    Ok(model)
+}
+
 /// Replaces every convolution of `model` that `DirectConv` serves; how many
 /// were replaced. Nothing where the CPU lacks AVX2 or FMA.
 pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {

@@ -222,7 +222,7 @@ impl TractEngine {
         let fusion_path = file(&stages.fusion);
         let fusion_inputs = [("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, cf])];
         let parsed = load_model("fusion", &fusion_path)?;
-        let fusion = build_stage_with("fusion", parsed.clone(), &dims(&fusion_inputs), FUSION_OUTPUTS, true)?;
+        let fusion = build_stage("fusion", parsed.clone(), &dims(&fusion_inputs), FUSION_OUTPUTS, true)?;
         let fusion_bytes = std::fs::metadata(&fusion_path).map_or(0, |m| m.len() as usize);
         let fusion_typed = if folding_pays(fusion_bytes) {
             Some(Arc::new(typed_stage("fusion", parsed, &dims(&fusion_inputs))?))
@@ -294,8 +294,7 @@ impl TractEngine {
         let image = model.input_outlets().map_err(err)?[0];
         model.set_input_outlets(&[image]).map_err(err)?;
         let outputs = positions_typed(name, &model, FUSION_OUTPUTS)?;
-        let model = direct_conv::rewritten(model).map_err(err)?;
-        let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
+        let plan = direct_conv::optimized(model).map_err(err)?.into_runnable().map_err(err)?;
         // the shared fusion stage's size and threads: the fold removes work, it adds none
         let mut stage = Stage::new(name, plan, outputs, self.fusion.macs);
         stage.threads = self.fusion.threads.clone();
@@ -470,7 +469,7 @@ fn load_encoder(
     let (model, stem) =
         stem::parse(&onnx_loader(), path, Some(input), side).map_err(|e| EngineError::stage(name, e))?;
     let shape = stem.map_or_else(|| vec![1, 3, side, side], |s| s.shape().to_vec());
-    Ok((build_stage_with(name, model, &dims(&[(input, shape)]), &[output], true)?, stem))
+    Ok((build_stage(name, model, &dims(&[(input, shape)]), &[output], true)?, stem))
 }
 
 /// An encoder's input tensor: the image, or its patches where the stem was rewritten.
@@ -482,19 +481,9 @@ fn encoder_input(name: &'static str, stem: Option<Stem>, side: usize, image: &[f
 }
 
 /// A parsed stage typed with `inputs`' shapes (symbolic where a dim is),
-/// optimised and made runnable.
+/// optimised and made runnable; `direct`: its 3x3 convolutions run as direct convolutions
+/// (direct_conv.rs) where the CPU serves them.
 fn build_stage(
-    name: &'static str,
-    model: InferenceModel,
-    inputs: &[(&str, TVec<TDim>)],
-    outputs: &[&str],
-) -> Result<Stage, EngineError> {
-    build_stage_with(name, model, inputs, outputs, false)
-}
-
-/// `build_stage`, with the 3x3 convolutions run as direct convolutions
-/// (direct_conv.rs) where `direct` and the CPU serves them.
-fn build_stage_with(
     name: &'static str,
     mut model: InferenceModel,
     inputs: &[(&str, TVec<TDim>)],
@@ -507,8 +496,8 @@ fn build_stage_with(
     let outputs = positions(name, &model, &output_outlets, outputs)?;
     let typed = model.into_typed().map_err(err)?;
     let count = macs(&typed);
-    let typed = if direct { direct_conv::rewritten(typed).map_err(err)? } else { typed };
-    let plan = typed.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
+    let optimized = if direct { direct_conv::optimized(typed) } else { typed.into_optimized() };
+    let plan = optimized.map_err(err)?.into_runnable().map_err(err)?;
     Ok(Stage::new(name, plan, outputs, count))
 }
 
@@ -545,7 +534,7 @@ impl Aggregator {
         let size = std::fs::metadata(path).map_err(|e| EngineError::stage(name, e))?.len();
         let build = |model, frames: TDim| {
             let shape = tvec![1.to_dim(), frames, ki.to_dim(), c.to_dim()];
-            build_stage(name, model, &[("frame_tokens", shape)], &["image_tokens"])
+            build_stage(name, model, &[("frame_tokens", shape)], &["image_tokens"], false)
         };
         let plans = if size.saturating_mul(max_frames as u64) <= per_count_max {
             AggregatorPlans::PerCount(
