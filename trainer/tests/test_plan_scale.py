@@ -83,3 +83,27 @@ def test_the_oracles_keep_the_peak_to_what_they_know():
     assert not peak_within_1m(heat, masks["true type"], truth, 10.0)
     assert peak_within_1m(heat, masks["true type, area within x1.5"], truth, 10.0)
     assert peak_within_1m(heat, masks["true room"], truth, 10.0)
+
+
+def test_the_area_prior_moves_the_peak_to_a_room_of_the_estimated_size():
+    from floorloc_trainer.probe_area import AreaHead, cell_log_areas, with_area_prior, within_1m
+    # a 2x1 m room (0) beside a 2x2 m room (1) on a 10 px/m plan; a wall column between them
+    room = np.full((20, 41), -1, np.int64)
+    room[:10, 0:20], room[:, 21:41] = 0, 1
+    log_area = cell_log_areas(room, 2, px_per_m=10.0)
+    assert np.allclose(log_area[0, 0], np.log(2.0)) and np.allclose(log_area[0, 30], np.log(4.0))
+    assert np.isneginf(log_area[0, 20]) and np.isneginf(log_area[15, 5])
+    heat = np.zeros(room.shape)
+    heat[5, 5], heat[5, 30] = 1.0, 0.5  # the heatmap prefers the small room
+    valid = np.ones(room.shape, bool)
+    truth = (30.5, 5.5)
+    assert not within_1m(heat, valid, truth, 10.0)
+    # a view that says "about 4 m^2" moves the peak into the large room; a loose prior does not
+    assert within_1m(with_area_prior(heat, log_area, np.log(4.0), 0.3), valid, truth, 10.0)
+    assert not within_1m(with_area_prior(heat, log_area, np.log(4.0), 5.0), valid, truth, 10.0)
+    # no cell outside a room can win, however high its logit
+    heat[15, 5] = 99.0
+    score = with_area_prior(heat, log_area, np.log(2.0), 0.3)
+    assert np.isneginf(score[15, 5]) and within_1m(score, valid, (5.5, 5.5), 10.0)
+    head = AreaHead(8)
+    assert head(torch.zeros(3, 16, 8)).shape == (3,)
