@@ -60,15 +60,7 @@ fn main() -> TractResult<()> {
         .map(|(i, s)| Tensor::from_shape(s, &noise(s.iter().product(), 7 + i as u64)))
         .collect::<TractResult<_>>()?;
     if let Some(ci) = baked {
-        // the input becomes a constant of the graph, so tract folds what
-        // depends on it alone and packs it once, at optimisation
-        let outlet = typed.input_outlets()?[ci];
-        let mut patch = TypedModelPatch::default();
-        let k = patch.add_const("baked_input", values[ci].clone())?;
-        patch.shunt_outside(&typed, outlet, k)?;
-        patch.apply(&mut typed)?;
-        let rest: Vec<OutletId> = typed.input_outlets()?.iter().copied().filter(|o| *o != outlet).collect();
-        typed.set_input_outlets(&rest)?;
+        common::bake_input(&mut typed, ci, values[ci].clone())?;
     }
     let t_opt = Instant::now();
     let plan = typed.into_optimized()?.into_runnable()?;

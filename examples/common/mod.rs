@@ -99,3 +99,24 @@ pub fn load_typed(
     }
     Ok((model.into_typed()?, shapes))
 }
+
+/// `typed` with input `slot` replaced by the constant `value` (as the
+/// engine folds a floorplan's tokens into the fusion stage: tract folds
+/// what depends on it alone and packs it once, at optimisation); the other
+/// inputs stay.
+#[allow(dead_code)]
+pub fn bake_input(
+    typed: &mut tract_onnx::prelude::TypedModel,
+    slot: usize,
+    value: tract_onnx::prelude::Tensor,
+) -> tract_onnx::prelude::TractResult<()> {
+    use tract_onnx::prelude::*;
+    use tract_onnx::tract_core::internal::TypedModelPatch;
+    let outlet = typed.input_outlets()?[slot];
+    let mut patch = TypedModelPatch::default();
+    let k = patch.add_const("baked_input", value)?;
+    patch.shunt_outside(typed, outlet, k)?;
+    patch.apply(typed)?;
+    let rest: Vec<OutletId> = typed.input_outlets()?.iter().copied().filter(|o| *o != outlet).collect();
+    typed.set_input_outlets(&rest)
+}

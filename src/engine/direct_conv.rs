@@ -28,7 +28,7 @@ use tract_onnx::tract_core::ops::cnn::conv::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::cnn::PaddingSpec;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-const LANES: usize = 8;
+pub(super) const LANES: usize = 8;
 /// The widest tile: 2 vectors of output channels. (Tiles of 3 vectors x 4
 /// pixels, 12 accumulators too, left one register for the broadcasts and
 /// ran at half the rate.)
@@ -62,10 +62,10 @@ fn tiles(cout: usize) -> Vec<(usize, usize)> {
 /// cache line.
 #[derive(Debug, Clone, Copy)]
 #[repr(C, align(32))]
-struct Vector([f32; LANES]);
+pub(super) struct Vector(pub(super) [f32; LANES]);
 
 impl Vector {
-    fn floats(v: &[Vector]) -> &[f32] {
+    pub(super) fn floats(v: &[Vector]) -> &[f32] {
         // SAFETY: Vector is repr(C) over [f32; LANES] with no padding
         // (32 bytes, align 32), so the slice is that many floats.
         unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<f32>(), v.len() * LANES) }
@@ -526,6 +526,7 @@ pub fn rewritten(model: TypedModel) -> TractResult<TypedModel> {
     }
     let mut model = model.into_decluttered()?;
     rewrite(&mut model)?;
+    super::direct_matmul::rewrite(&mut model)?;
     Ok(model)
 }
 
@@ -561,7 +562,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
     /// The convolution by its definition.
@@ -593,7 +594,7 @@ mod tests {
     }
 
     /// Deterministic values in [-1, 1).
-    fn noise(n: usize, seed: u64) -> Vec<f32> {
+    pub(in crate::engine) fn noise(n: usize, seed: u64) -> Vec<f32> {
         let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
         (0..n)
             .map(|_| {

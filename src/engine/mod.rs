@@ -4,6 +4,7 @@
 
 pub mod decode;
 pub mod direct_conv;
+pub mod direct_matmul;
 pub mod manifest;
 pub mod postprocess;
 pub mod preprocess;

@@ -534,7 +534,7 @@ impl Aggregator {
         let size = std::fs::metadata(path).map_err(|e| EngineError::stage(name, e))?.len();
         let build = |model, frames: TDim| {
             let shape = tvec![1.to_dim(), frames, ki.to_dim(), c.to_dim()];
-            build_stage(name, model, &[("frame_tokens", shape)], &["image_tokens"], false)
+            build_stage(name, model, &[("frame_tokens", shape)], &["image_tokens"], true)
         };
         let plans = if size.saturating_mul(max_frames as u64) <= per_count_max {
             AggregatorPlans::PerCount(
