@@ -39,6 +39,13 @@ const ROWS: usize = 6;
 /// here, the rest for the vector operand's block and the output).
 const CHUNK_BYTES: usize = 16 << 10;
 
+/// The most bytes of weights a product may have here. The kernel re-reads
+/// the weights for every chunk of rows, from the L2 cache where they fit
+/// (512 KB a core here); larger matrices (the paper-size ViT's 768 x 3072)
+/// need the blocking of tract's own matrix product, which packs both
+/// operands into cache-sized panels.
+const MAX_WEIGHT_BYTES: usize = 128 << 10;
+
 /// Where the operands of `y[M, N] = a[M, K] b[K, N]` lie.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Layout {
@@ -140,7 +147,8 @@ impl DirectMatMul {
     /// `bias`: one per output channel (`Product::channels`), or none;
     /// `relu`: the output's negative values stored as 0; `shape` the
     /// output's (its product `m * n`). None where the CPU cannot run the
-    /// kernel or the sizes do not fit.
+    /// kernel, the sizes do not fit, or the weights are over
+    /// `MAX_WEIGHT_BYTES`.
     pub fn new(
         product: Product,
         weights: Weights,
@@ -151,6 +159,9 @@ impl DirectMatMul {
         let Product { m, k, n, layout } = product;
         let channels = product.channels();
         if !available() || m == 0 || k == 0 || n == 0 || weights.len() != k * channels {
+            return None;
+        }
+        if 4 * k * channels.div_ceil(LANES) * LANES > MAX_WEIGHT_BYTES {
             return None;
         }
         if shape.iter().product::<usize>() != m * n || bias.is_some_and(|b| b.len() != channels) {
@@ -819,5 +830,13 @@ mod tests {
             DirectMatMul::new(left, plain, None, false, shape(&[8, 12])).is_none(),
             "12 pixels: not a multiple of 8"
         );
+        // the paper size's linear layers stay tract's (its blocking for large matrices)
+        let big = vec![0.0; 768 * 768];
+        let vit = Product { m: 2025, k: 768, n: 768, layout: Layout::Rows { inner: None } };
+        assert!(DirectMatMul::new(vit, Weights::KMajor(&big), None, false, shape(&[2025, 768])).is_none(), "2.3 MB");
+        let tiny = vec![0.0; 192 * 96];
+        let mlp = Product { m: 256, k: 192, n: 96, layout: Layout::Rows { inner: None } };
+        let served = DirectMatMul::new(mlp, Weights::KMajor(&tiny), None, false, shape(&[256, 96])).is_some();
+        assert_eq!(served, available(), "72 KB");
     }
 }
