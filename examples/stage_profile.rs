@@ -8,8 +8,9 @@
 //!
 //!     cargo run --release --example stage_profile -- FILE.onnx SHAPE [SHAPE ...] [--reps N] [--top K] [--direct]
 //!
-//! `--direct`: the 3x3 convolutions replaced as the engine replaces an
-//! encoder's (`floorloc::engine::direct_conv`; without it, tract's own).
+//! `--direct`: the engine's direct kernels in, as it loads every stage (the
+//! 3x3 convolutions, `floorloc::engine::direct_conv`, and the products with
+//! small constant weights, `direct_matmul`; without it, tract's own).
 //!
 //! SHAPE is one input's dims joined by `x`, in the file's input order, e.g.
 //! for the tiny aggregator over 7 frames:
@@ -51,7 +52,7 @@ fn main() -> TractResult<()> {
         positional.split_first().ok_or_else(|| TractError::msg("usage: FILE.onnx SHAPE [SHAPE ...]"))?;
     let (mut typed, shapes) = load_typed(file, &parse_shapes(shapes)?)?;
     if direct {
-        // the 3x3 convolutions as the engine runs an encoder's (direct_conv.rs)
+        // the kernels the engine puts in (direct_conv.rs, direct_matmul.rs)
         typed = floorloc::engine::direct_conv::rewritten(typed)?;
     }
     let values: Vec<Tensor> = shapes

@@ -517,9 +517,11 @@ fn for_node(model: &TypedModel, node: &TypedNode) -> TractResult<Option<DirectCo
     Ok(DirectConv::new(cin, cout, stride, dims[1], dims[2], weights, &bias))
 }
 
-/// `model` decluttered (where tract's convolutions have their weights and
-/// bias as constants) with its convolutions replaced (`rewrite`); as it is
-/// where the CPU lacks AVX2 or FMA.
+/// `model` decluttered (where tract's convolutions and products have their
+/// weights and bias as constants) with the engine's direct kernels in: its
+/// 3x3 convolutions replaced (`rewrite`), then its products with small
+/// constant weights (`direct_matmul::rewrite`); as it is where the CPU
+/// lacks AVX2 or FMA.
 pub fn rewritten(model: TypedModel) -> TractResult<TypedModel> {
     if !available() {
         return Ok(model);
@@ -530,8 +532,8 @@ pub fn rewritten(model: TypedModel) -> TractResult<TypedModel> {
     Ok(model)
 }
 
-/// `model` optimised with its convolutions replaced: decluttered once, the
-/// rewrite, then tract's optimisation (`into_optimized` would declutter the
+/// `model` optimised with the direct kernels in: decluttered once, the
+/// rewrites (`rewritten`), then tract's optimisation (`into_optimized` would declutter the
 /// graph a second time). The engine's way for every stage it rewrites, at
 /// start-up and for each folded floorplan.
 pub fn optimized(model: TypedModel) -> TractResult<TypedModel> {

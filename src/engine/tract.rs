@@ -222,7 +222,7 @@ impl TractEngine {
         let fusion_path = file(&stages.fusion);
         let fusion_inputs = [("image_tokens", vec![1, ki, c]), ("floorplan_tokens", vec![1, kf, cf])];
         let parsed = load_model("fusion", &fusion_path)?;
-        let fusion = build_stage("fusion", parsed.clone(), &dims(&fusion_inputs), FUSION_OUTPUTS, true)?;
+        let fusion = build_stage("fusion", parsed.clone(), &dims(&fusion_inputs), FUSION_OUTPUTS)?;
         let fusion_bytes = std::fs::metadata(&fusion_path).map_or(0, |m| m.len() as usize);
         let fusion_typed = if folding_pays(fusion_bytes) {
             Some(Arc::new(typed_stage("fusion", parsed, &dims(&fusion_inputs))?))
@@ -469,7 +469,7 @@ fn load_encoder(
     let (model, stem) =
         stem::parse(&onnx_loader(), path, Some(input), side).map_err(|e| EngineError::stage(name, e))?;
     let shape = stem.map_or_else(|| vec![1, 3, side, side], |s| s.shape().to_vec());
-    Ok((build_stage(name, model, &dims(&[(input, shape)]), &[output], true)?, stem))
+    Ok((build_stage(name, model, &dims(&[(input, shape)]), &[output])?, stem))
 }
 
 /// An encoder's input tensor: the image, or its patches where the stem was rewritten.
@@ -481,14 +481,14 @@ fn encoder_input(name: &'static str, stem: Option<Stem>, side: usize, image: &[f
 }
 
 /// A parsed stage typed with `inputs`' shapes (symbolic where a dim is),
-/// optimised and made runnable; `direct`: its 3x3 convolutions run as direct convolutions
-/// (direct_conv.rs) where the CPU serves them.
+/// optimised with the engine's direct kernels (the 3x3 convolutions and the
+/// products with small constant weights, where the CPU serves them:
+/// direct_conv.rs, direct_matmul.rs) and made runnable.
 fn build_stage(
     name: &'static str,
     mut model: InferenceModel,
     inputs: &[(&str, TVec<TDim>)],
     outputs: &[&str],
-    direct: bool,
 ) -> Result<Stage, EngineError> {
     let err = |e| EngineError::stage(name, e);
     order_and_type_inputs(name, &mut model, inputs)?;
@@ -496,8 +496,7 @@ fn build_stage(
     let outputs = positions(name, &model, &output_outlets, outputs)?;
     let typed = model.into_typed().map_err(err)?;
     let count = macs(&typed);
-    let optimized = if direct { direct_conv::optimized(typed) } else { typed.into_optimized() };
-    let plan = optimized.map_err(err)?.into_runnable().map_err(err)?;
+    let plan = direct_conv::optimized(typed).map_err(err)?.into_runnable().map_err(err)?;
     Ok(Stage::new(name, plan, outputs, count))
 }
 
@@ -534,7 +533,7 @@ impl Aggregator {
         let size = std::fs::metadata(path).map_err(|e| EngineError::stage(name, e))?.len();
         let build = |model, frames: TDim| {
             let shape = tvec![1.to_dim(), frames, ki.to_dim(), c.to_dim()];
-            build_stage(name, model, &[("frame_tokens", shape)], &["image_tokens"], true)
+            build_stage(name, model, &[("frame_tokens", shape)], &["image_tokens"])
         };
         let plans = if size.saturating_mul(max_frames as u64) <= per_count_max {
             AggregatorPlans::PerCount(
