@@ -77,7 +77,9 @@ fn main() -> TractResult<()> {
     let mut diff = 0f32;
     for (a, b) in a.iter().zip(&b) {
         let (a, b) = (a.try_as_plain_ram()?, b.try_as_plain_ram()?);
-        diff = a.as_slice::<f32>()?.iter().zip(b.as_slice::<f32>()?).map(|(x, y)| (x - y).abs()).fold(diff, f32::max);
+        // NaN on either side (an element left unwritten) reads as infinite
+        let worst = |w: f32, d: f32| if d.is_nan() { f32::INFINITY } else { w.max(d) };
+        diff = a.as_slice::<f32>()?.iter().zip(b.as_slice::<f32>()?).map(|(x, y)| (x - y).abs()).fold(diff, worst);
     }
     let (mut ta, mut tb): (Vec<f64>, Vec<f64>) = (Vec::with_capacity(reps), Vec::with_capacity(reps));
     for _ in 0..reps {

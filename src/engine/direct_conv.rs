@@ -595,6 +595,13 @@ pub(super) mod tests {
         out
     }
 
+    /// The largest absolute difference, infinite where either side is NaN
+    /// (an element left unwritten: the outputs start as NaN).
+    pub(in crate::engine) fn worst_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len(), "outputs of different sizes");
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, |w, d| if d.is_nan() { f32::INFINITY } else { w.max(d) })
+    }
+
     /// Deterministic values in [-1, 1).
     pub(in crate::engine) fn noise(n: usize, seed: u64) -> Vec<f32> {
         let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
@@ -642,8 +649,7 @@ pub(super) mod tests {
                 let xi = &x[n * cin * h * w..][..cin * h * w];
                 op.run_image(xi, &mut out[n * out_len..][..out_len], &mut scratch);
                 let want = reference(&op, &weights, &bias, xi);
-                let worst =
-                    want.iter().zip(&out[n * out_len..][..out_len]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                let worst = worst_diff(&want, &out[n * out_len..][..out_len]);
                 assert!(worst < 1e-4 * (cin as f32 * 9.0).sqrt(), "{cin}->{cout} s{stride} {h}x{w}: max diff {worst}");
             }
         }

@@ -109,7 +109,7 @@ impl Weights<'_> {
 /// are `[M, K]` as they are broadcast.
 #[derive(Debug, Clone)]
 pub struct DirectMatMul {
-    pub product: Product,
+    product: Product,
     /// The output's shape (`[M, N]` with the einsum's axes).
     shape: TVec<usize>,
     /// N padded to a multiple of 8: the columns the kernel computes.
@@ -204,6 +204,24 @@ impl DirectMatMul {
             row_bias: Arc::new(row_bias),
             relu,
         })
+    }
+
+    /// Its sizes and layout.
+    pub fn product(&self) -> Product {
+        self.product
+    }
+
+    /// Whether negative sums are stored as 0 (a ReLU taken in).
+    pub fn relu(&self) -> bool {
+        self.relu
+    }
+
+    /// The bias added to each output channel (zeros where none was taken in).
+    pub fn bias(&self) -> &[f32] {
+        match self.product.layout {
+            Layout::WeightsLeft => &self.row_bias[..self.product.m],
+            _ => &self.col_bias[..self.product.n],
+        }
     }
 
     /// Whether the kernel's `[M, cols]` sums are the output as they lie.
@@ -471,6 +489,11 @@ fn for_node(model: &TypedModel, node: &TypedNode) -> TractResult<Option<(DirectM
     let concrete = |s: &ShapeFact| s.iter().map(|d| d.to_usize().ok()).collect::<Option<Vec<usize>>>();
     let (Some(a_dims), Some(out_dims)) = (concrete(&a.shape), concrete(&output.shape)) else { return Ok(None) };
     let (inputs, outputs) = einsum.axes.to_strs();
+    // an axis written twice in one operand (a diagonal) is not a plain product
+    let repeats = |s: &str| s.chars().enumerate().any(|(i, c)| s.chars().skip(i + 1).any(|d| d == c));
+    if inputs.iter().chain(outputs.iter()).any(|s| repeats(s)) {
+        return Ok(None);
+    }
     // each operand's axes of more than one element, in order, with their sizes
     let axes = |s: &str, dims: &[usize]| -> Option<Vec<(char, usize)>> {
         (s.chars().count() == dims.len())
@@ -524,7 +547,7 @@ fn for_node(model: &TypedModel, node: &TypedNode) -> TractResult<Option<(DirectM
         Layout::WeightsLeft => Product { m: channel.1, k, n: p, layout },
         _ => Product { m: p, k, n: channel.1, layout },
     };
-    let weights = weights.try_as_plain_ram()?;
+    let Ok(weights) = weights.try_as_plain_ram() else { return Ok(None) };
     let weights = weights_of(weights.as_slice::<f32>()?);
     // a bias added right after, then a ReLU, go in too where they can
     let channel_axis = outputs[0].chars().position(|c| c == channel.0).unwrap_or(0);
@@ -568,7 +591,7 @@ fn bias_after(
     if !fits {
         return Ok(None);
     }
-    let konst = konst.try_as_plain_ram()?;
+    let Ok(konst) = konst.try_as_plain_ram() else { return Ok(None) };
     Ok(Some((succ, konst.as_slice::<f32>()?.to_vec())))
 }
 
@@ -583,6 +606,10 @@ fn relu_after(model: &TypedModel, node: &TypedNode) -> TractResult<Option<usize>
 /// `node`'s only use where it is the binary op `B` with a constant as its
 /// other input and the same output shape; that node and the constant.
 fn binary_after<B: BinMiniOp>(model: &TypedModel, node: &TypedNode) -> TractResult<Option<(usize, Arc<Tensor>)>> {
+    // a model output stays as it is (taking the next op in would compute it twice)
+    if model.outputs.iter().any(|o| o.node == node.id) {
+        return Ok(None);
+    }
     let Some(succ) = model.single_succ(node.id)? else { return Ok(None) };
     let Some(bin) = succ.op_as::<TypedBinOp>() else { return Ok(None) };
     if !bin.0.is::<B>() || succ.inputs.len() != 2 || succ.outputs[0].fact.shape != node.outputs[0].fact.shape {
@@ -618,7 +645,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::direct_conv::tests::noise;
+    use crate::engine::direct_conv::tests::{noise, worst_diff};
 
     /// The product by its definition, laid out as the op's output; the
     /// weights `[channels, K]`.
@@ -680,6 +707,11 @@ mod tests {
             (256, 96, 192, rows, true, false),
             (28, 96, 96, rows, false, false),
             (12, 9, 12, rows, true, false),
+            (8, 10, 16, rows, false, false),
+            (9, 10, 32, rows, true, true),
+            (11, 10, 8, rows, false, false),
+            (17, 12, 24, Layout::Columns, true, false),
+            (15, 12, 16, Layout::WeightsLeft, false, true),
             (1792, 96, 4, Layout::Rows { inner: Some(256) }, false, false),
             (10, 7, 3, Layout::Rows { inner: Some(5) }, false, false),
             (18, 20, 40, Layout::Rows { inner: Some(6) }, false, false),
@@ -704,7 +736,7 @@ mod tests {
                 let mut out = vec![f32::NAN; m * n];
                 op.run(&x, &mut out);
                 let want = reference(p, &weights, bias, relu, &x);
-                let worst = want.iter().zip(&out).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                let worst = worst_diff(&want, &out);
                 assert!(worst < 1e-5 * (k as f32).sqrt(), "{p:?} {given:?}: max diff {worst}");
             }
         }
@@ -759,12 +791,7 @@ mod tests {
             |m: TypedModel| m.into_optimized().unwrap().into_runnable().unwrap().run(tvec![x.clone().into()]).unwrap();
         let (a, b) = (run(a), run(b));
         let (a, b) = (a[0].try_as_plain_ram().unwrap(), b[0].try_as_plain_ram().unwrap());
-        a.as_slice::<f32>()
-            .unwrap()
-            .iter()
-            .zip(b.as_slice::<f32>().unwrap())
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f32::max)
+        worst_diff(a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap())
     }
 
     #[test]
@@ -792,11 +819,56 @@ mod tests {
         let (typed, direct) = stage("image_encoder.onnx", &[1, 3, 128, 128]);
         let ops: Vec<&DirectMatMul> = direct.nodes().iter().filter_map(|n| n.op_as::<DirectMatMul>()).collect();
         // the stem over its patches (bias and ReLU in), the projection out to tokens (bias in)
-        let layouts: Vec<(Layout, bool)> = ops.iter().map(|op| (op.product.layout, op.relu)).collect();
+        let layouts: Vec<(Layout, bool)> = ops.iter().map(|op| (op.product().layout, op.relu())).collect();
         assert_eq!(layouts, [(Layout::WeightsLeft, true), (Layout::Columns, false)]);
+        // each with its convolution's bias (trained, so not all zero) ...
+        assert!(ops.iter().all(|op| op.bias().iter().any(|&b| b != 0.0)));
+        // ... and no bias or ReLU left after it
+        let after_direct = |n: &TypedNode| {
+            n.inputs.iter().any(|i| direct.node(i.node).op_is::<DirectMatMul>())
+                && n.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Add>() || b.0.is::<Max>())
+        };
+        assert_eq!(direct.nodes().iter().filter(|n| after_direct(n)).count(), 0);
         assert_eq!(direct.nodes().iter().filter(|n| n.op_is::<EinSum>()).count(), 0);
         let worst = max_diff(typed, direct);
         assert!(worst < 1e-4, "max diff {worst}");
+    }
+
+    /// Whether `for_node` takes the einsum `expr` of activations of shape
+    /// `x` times constant weights of shape `w`.
+    fn served(expr: &str, x: &[usize], w: &[usize]) -> bool {
+        let (inputs, output) = expr.split_once("->").unwrap();
+        let inputs: Vec<&str> = inputs.split(',').collect();
+        let axes = AxesMapping::from_strs(&inputs, &[output]).unwrap();
+        let mut model = TypedModel::default();
+        let xs = model.add_source("x", f32::fact(x)).unwrap();
+        let weights = Tensor::from_shape(w, &noise(w.iter().product(), 1)).unwrap();
+        let ws = model.add_const("w", weights).unwrap();
+        let y = model.wire_node("product", EinSum::new(axes, f32::datum_type()), &[xs, ws]).unwrap();
+        model.select_output_outlets(&y).unwrap();
+        for_node(&model, model.node(y[0].node)).unwrap().is_some()
+    }
+
+    #[test]
+    fn takes_only_the_einsums_whose_layout_it_has() {
+        if !available() {
+            return;
+        }
+        // a linear layer over tokens, either way round; a 1x1 convolution, to tokens or to channels
+        assert!(served("amk,kn->amn", &[1, 12, 8], &[8, 16]));
+        assert!(served("mk,nk->mn", &[12, 8], &[16, 8]));
+        assert!(served("ihw,oi->hwo", &[8, 4, 6], &[16, 8]));
+        assert!(served("nihw,oi->nohw", &[1, 8, 4, 6], &[16, 8]));
+        // a diagonal (an axis twice in one operand)
+        assert!(!served("mkk,kkn->mn", &[12, 4, 4], &[4, 4, 8]));
+        // weights with two free axes, or a batch axis of their own
+        assert!(!served("mk,kno->mno", &[12, 8], &[8, 4, 8]));
+        assert!(!served("bmk,bkn->bmn", &[2, 12, 8], &[2, 8, 16]));
+        // the contracted axes apart in the activations, or in another order than in the weights
+        assert!(!served("kmj,kjn->mn", &[4, 12, 2], &[4, 2, 8]));
+        assert!(!served("mkj,jkn->mn", &[12, 4, 2], &[2, 4, 8]));
+        // the output's axes in an order no layout writes
+        assert!(!served("hwk,kn->whn", &[4, 6, 8], &[8, 16]));
     }
 
     #[test]
@@ -821,10 +893,7 @@ mod tests {
         );
         let inner = Product { m: 6, k: 4, n: 8, layout: Layout::Rows { inner: Some(4) } };
         assert!(DirectMatMul::new(inner, plain, None, false, shape(&[1, 8, 6])).is_none(), "I not dividing M");
-        assert!(
-            DirectMatMul::new(rows(0, 4, 8), Weights::KMajor(&[]), None, false, shape(&[0, 8])).is_none(),
-            "no rows"
-        );
+        assert!(DirectMatMul::new(rows(0, 4, 8), plain, None, false, shape(&[0, 8])).is_none(), "no rows");
         let left = Product { m: 8, k: 4, n: 12, layout: Layout::WeightsLeft };
         assert!(
             DirectMatMul::new(left, plain, None, false, shape(&[8, 12])).is_none(),
