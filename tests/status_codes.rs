@@ -268,9 +268,15 @@ async fn deadline_exceeded_when_the_answer_cannot_come_in_time() {
     req.set_timeout(Duration::from_millis(20));
     assert!(matches!(loc.localize(req).await.unwrap_err().code(), Code::DeadlineExceeded | Code::Cancelled));
     drop(closed);
-    // the two frames whose callers gave up keep their places until the
-    // worker has let go of them (it runs the first, drops the second)
-    until("the abandoned frames are out", async || server.metric("floorloc_inference_in_flight").await == 0.0).await;
+    // the two frames whose callers gave up: their places are free once the
+    // callers are gone, but the second stays in the queue until the worker
+    // takes it (it runs the first, drops the second); a frame sent before
+    // then finds the queue full and is refused as at capacity
+    until("the abandoned frames are out", async || {
+        server.metric("floorloc_inference_in_flight").await == 0.0
+            && server.metric("floorloc_inference_queue_depth").await == 0.0
+    })
+    .await;
     let after = loc.localize(localize(png(16, 16, [5, 5, 5]))).await;
     assert!(after.is_ok(), "{after:?}");
     assert!(

@@ -58,12 +58,15 @@ pub enum InferError {
 
 /// Proof of admission; released when the request is answered or dropped.
 pub struct Permit {
-    _permit: OwnedSemaphorePermit,
+    permit: Option<OwnedSemaphorePermit>,
     metrics: Arc<Metrics>,
 }
 
 impl Drop for Permit {
     fn drop(&mut self) {
+        // the place first, then the gauge: it never reads lower than the
+        // places taken (a caller that sees it fall may count on the place)
+        drop(self.permit.take());
         self.metrics.in_flight.dec();
     }
 }
@@ -209,7 +212,7 @@ impl Pool {
         match self.permits.clone().try_acquire_owned() {
             Ok(permit) => {
                 self.metrics.in_flight.inc();
-                Ok(Permit { _permit: permit, metrics: self.metrics.clone() })
+                Ok(Permit { permit: Some(permit), metrics: self.metrics.clone() })
             }
             Err(tokio::sync::TryAcquireError::Closed) => Err(InferError::ShuttingDown),
             Err(tokio::sync::TryAcquireError::NoPermits) => {
