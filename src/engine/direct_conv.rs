@@ -548,17 +548,31 @@ pub fn optimized(model: TypedModel) -> TractResult<TypedModel> {
 /// Replaces every convolution of `model` that `DirectConv` serves; how many
 /// were replaced. Nothing where the CPU lacks AVX2 or FMA.
 pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
+    replace_each(model, |model, node| Ok(for_node(model, node)?.map(|op| (op, node.id))))
+}
+
+/// The direct kernels' rewrite: for every node of `model` (in evaluation
+/// order) that `take` gives an op for, the op is wired to the node's first
+/// input and takes the place of the output of the node `take` names (the
+/// node itself, or one after it that the op took in); how many were
+/// replaced. Nothing where the CPU lacks AVX2 or FMA.
+pub(super) fn replace_each<O: TypedOp>(
+    model: &mut TypedModel,
+    take: impl Fn(&TypedModel, &TypedNode) -> TractResult<Option<(O, usize)>>,
+) -> TractResult<usize> {
     if !available() {
         return Ok(0);
     }
     let mut count = 0;
     for id in model.eval_order()? {
         let node = model.node(id);
-        if let Some(op) = for_node(model, node)? {
-            let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
-            patch.apply(model)?;
-            count += 1;
-        }
+        let Some((op, last)) = take(model, node)? else { continue };
+        let mut patch = TypedModelPatch::default();
+        let x = patch.tap_model(model, node.inputs[0])?;
+        let y = patch.wire_node(&node.name, op, &[x])?[0];
+        patch.shunt_outside(model, OutletId::new(last, 0), y)?;
+        patch.apply(model)?;
+        count += 1;
     }
     Ok(count)
 }

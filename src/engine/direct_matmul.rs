@@ -624,22 +624,7 @@ fn binary_after<B: BinMiniOp>(model: &TypedModel, node: &TypedNode) -> TractResu
 /// serves (and the bias and ReLU it takes in); how many were replaced.
 /// Nothing where the CPU lacks AVX2 or FMA.
 pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
-    if !available() {
-        return Ok(0);
-    }
-    let mut count = 0;
-    for id in model.eval_order()? {
-        let node = model.node(id);
-        let Some((op, last)) = for_node(model, node)? else { continue };
-        let mut patch = TypedModelPatch::default();
-        let x = patch.tap_model(model, node.inputs[0])?;
-        let y = patch.wire_node(&node.name, op, &[x])?[0];
-        // the product, or the last op it took in, now comes from the op
-        patch.shunt_outside(model, OutletId::new(last, 0), y)?;
-        patch.apply(model)?;
-        count += 1;
-    }
-    Ok(count)
+    super::direct_conv::replace_each(model, for_node)
 }
 
 #[cfg(test)]
