@@ -29,6 +29,7 @@ from torch import nn
 
 from .data import frames_to_tensor, room_index_map
 from .from_bundle import model_from_bundle
+from .plan_scale import peak_within_1m
 from .train import load_or_build_pool
 
 
@@ -45,12 +46,6 @@ def with_area_prior(heat: np.ndarray, log_area: np.ndarray, estimate: float, sig
     log area around the view's estimate; cells in no room are ruled out."""
     prior = -0.5 * ((log_area - estimate) / sigma) ** 2
     return np.where(np.isfinite(log_area), heat + prior, -np.inf)
-
-
-def within_1m(score: np.ndarray, valid: np.ndarray, truth_xy, px_per_m: float) -> bool:
-    peak = int(np.argmax(np.where(valid, score, -np.inf)))
-    pi, pj = divmod(peak, score.shape[1])
-    return bool(np.hypot(pj + 0.5 - truth_xy[0], pi + 0.5 - truth_xy[1]) / px_per_m <= 1.0)
 
 
 class AreaHead(nn.Module):
@@ -127,14 +122,14 @@ def prior_gains(model, pool: list, estimates: np.ndarray, sigmas) -> dict:
         for w in range(frames.shape[0]):
             tx, ty = fs.xy[w, -1]
             truth = log_area[min(int(ty), side - 1), min(int(tx), side - 1)]
-            hits.setdefault("model", []).append(within_1m(heat[w], fs.valid, (tx, ty), ppm))
+            hits.setdefault("model", []).append(peak_within_1m(heat[w], fs.valid, (tx, ty), ppm))
             for sigma in sigmas:
                 for name, centre in (("estimated", estimates[i]), ("true", truth)):
                     if not np.isfinite(centre):
                         continue
                     score = with_area_prior(heat[w], log_area, float(centre), sigma)
                     hits.setdefault(f"{name} area, sigma {sigma}", []).append(
-                        within_1m(score, fs.valid, (tx, ty), ppm))
+                        peak_within_1m(score, fs.valid, (tx, ty), ppm))
             i += 1
     return {k: float(np.mean(v)) for k, v in hits.items()}
 

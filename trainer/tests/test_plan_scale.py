@@ -86,7 +86,8 @@ def test_the_oracles_keep_the_peak_to_what_they_know():
 
 
 def test_the_area_prior_moves_the_peak_to_a_room_of_the_estimated_size():
-    from floorloc_trainer.probe_area import AreaHead, cell_log_areas, with_area_prior, within_1m
+    from floorloc_trainer.plan_scale import peak_within_1m as within_1m
+    from floorloc_trainer.probe_area import AreaHead, cell_log_areas, with_area_prior
     # a 2x1 m room (0) beside a 2x2 m room (1) on a 10 px/m plan; a wall column between them
     room = np.full((20, 41), -1, np.int64)
     room[:10, 0:20], room[:, 21:41] = 0, 1
