@@ -6,11 +6,15 @@
 //! per node, so a graph change can be aimed at what costs and checked
 //! against it.
 //!
-//!     cargo run --release --example stage_profile -- FILE.onnx SHAPE [SHAPE ...] [--reps N] [--top K] [--direct]
+//!     cargo run --release --example stage_profile -- FILE.onnx SHAPE [SHAPE ...] [--reps N] [--top K] [--direct] [--graph] [--decluttered]
 //!
 //! `--direct`: the engine's direct kernels in, as it loads every stage (the
 //! 3x3 convolutions, `floorloc::engine::direct_conv`, and the products with
 //! small constant weights, `direct_matmul`; without it, tract's own).
+//! `--graph`: also every node of the plan in order, with its inputs, its
+//! output's shape and its median time, to see what a pattern looks like
+//! once tract has optimised it; `--decluttered`: the same of the model
+//! before tract's optimisation, as the engine's rewrites see it.
 //!
 //! SHAPE is one input's dims joined by `x`, in the file's input order, e.g.
 //! for the tiny aggregator over 7 frames:
@@ -37,6 +41,8 @@ fn main() -> TractResult<()> {
     let mut top = 25usize;
     let mut baked: Option<usize> = None;
     let mut direct = false;
+    let mut graph = false;
+    let mut decluttered = false;
     let mut positional = Vec::new();
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -44,6 +50,8 @@ fn main() -> TractResult<()> {
             "--reps" => reps = it.next().ok_or_else(|| TractError::msg("--reps needs a value"))?.parse()?,
             "--const" => baked = Some(it.next().ok_or_else(|| TractError::msg("--const needs a value"))?.parse()?),
             "--direct" => direct = true,
+            "--graph" => graph = true,
+            "--decluttered" => decluttered = true,
             "--top" => top = it.next().ok_or_else(|| TractError::msg("--top needs a value"))?.parse()?,
             _ => positional.push(a.clone()),
         }
@@ -62,6 +70,11 @@ fn main() -> TractResult<()> {
         .collect::<TractResult<_>>()?;
     if let Some(ci) = baked {
         common::bake_input(&mut typed, ci, values[ci].clone())?;
+    }
+    if decluttered {
+        let model = if direct { typed.clone() } else { typed.clone().into_decluttered()? };
+        println!("decluttered, in order");
+        print_graph(&model, &model.eval_order()?, &HashMap::new());
     }
     let t_opt = Instant::now();
     let plan = typed.into_optimized()?.into_runnable()?;
@@ -95,6 +108,10 @@ fn main() -> TractResult<()> {
         }
     }
     let nodes: Vec<(usize, f64)> = per_node.into_iter().map(|(id, v)| (id, median(v))).collect();
+    if graph {
+        println!("plan, in order");
+        print_graph(plan.model(), plan.order_without_consts(), &nodes.iter().copied().collect());
+    }
     let summed: f64 = nodes.iter().map(|(_, ms)| ms).sum();
     println!(
         "{file}: {} nodes, median run {:.3} ms (sum of node medians {summed:.3} ms), {reps} runs",
@@ -122,4 +139,18 @@ fn main() -> TractResult<()> {
         println!("{:<60} {ms:>8.3} {:>9.1}%", label.chars().take(60).collect::<String>(), 100.0 * ms / summed);
     }
     Ok(())
+}
+
+/// Each node of `model` in `order`: its op, its output's shape, its inputs,
+/// and its median time where `ms` has one.
+fn print_graph(model: &TypedModel, order: &[usize], ms: &HashMap<usize, f64>) {
+    for &id in order {
+        let node = &model.nodes()[id];
+        let shape = node.outputs.first().map(|o| format!("{:?}", o.fact.shape)).unwrap_or_default();
+        let inputs: Vec<String> = node.inputs.iter().map(|i| format!("#{}", i.node)).collect();
+        let label: String = format!("#{id} {} {}", node.op().name(), node.name).chars().take(48).collect();
+        let time = ms.get(&id).map(|t| format!("{t:.3}")).unwrap_or_default();
+        println!("{label:<48} {time:>6}  {shape}  <- {}", inputs.join(" "));
+    }
+    println!();
 }

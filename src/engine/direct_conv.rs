@@ -46,6 +46,9 @@ const fn pixels(nv: usize) -> usize {
     }
 }
 
+/// A row's tiles of pixels: (first pixel, pixels).
+type RowTiles = Vec<(usize, usize)>;
+
 /// The output channels cut into tiles: (first channel, vectors), widest first.
 fn tiles(cout: usize) -> Vec<(usize, usize)> {
     let (mut v, mut oc0, mut out) = (cout / LANES, 0, Vec::new());
@@ -290,7 +293,7 @@ mod avx2 {
         // pixels each, where the width is not a multiple of 12 the last
         // ending at the row's end and overlapping the one before (those
         // pixels computed twice, to the same sums)
-        let plan: Vec<(usize, usize, Vec<(usize, usize)>)> = tiles(op.cout)
+        let plan: Vec<(usize, usize, super::RowTiles)> = tiles(op.cout)
             .into_iter()
             .map(|(oc0, nv)| {
                 let np = pixels(nv);
@@ -384,8 +387,8 @@ mod avx2 {
                 }
             }
             for (p, a) in acc.iter().enumerate() {
-                for v in 0..NV {
-                    _mm256_storeu_ps(sums.add(p * stride + v * LANES), a[v]);
+                for (v, a) in a.iter().enumerate() {
+                    _mm256_storeu_ps(sums.add(p * stride + v * LANES), *a);
                 }
             }
         }
@@ -520,8 +523,9 @@ fn for_node(model: &TypedModel, node: &TypedNode) -> TractResult<Option<DirectCo
 /// `model` decluttered (where tract's convolutions and products have their
 /// weights and bias as constants) with the engine's direct kernels in: its
 /// 3x3 convolutions replaced (`rewrite`), then its products with small
-/// constant weights (`direct_matmul::rewrite`); as it is where the CPU
-/// lacks AVX2 or FMA.
+/// constant weights (`direct_matmul::rewrite`), then its layer norms and
+/// softmaxes over the last axis (`direct_rows::rewrite`); as it is where
+/// the CPU lacks AVX2 or FMA.
 pub fn rewritten(model: TypedModel) -> TractResult<TypedModel> {
     if !available() {
         return Ok(model);
@@ -529,6 +533,7 @@ pub fn rewritten(model: TypedModel) -> TractResult<TypedModel> {
     let mut model = model.into_decluttered()?;
     rewrite(&mut model)?;
     super::direct_matmul::rewrite(&mut model)?;
+    super::direct_rows::rewrite(&mut model)?;
     Ok(model)
 }
 

@@ -628,7 +628,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use crate::engine::direct_conv::tests::{noise, worst_diff};
 
@@ -754,7 +754,7 @@ mod tests {
     }
 
     /// A stage file typed with `shape`, and with the engine's direct kernels.
-    fn stage(file: &str, shape: &[usize]) -> (TypedModel, TypedModel) {
+    pub(in crate::engine) fn stage(file: &str, shape: &[usize]) -> (TypedModel, TypedModel) {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny").join(file);
         let (mut model, stem) = match shape {
             [1, 3, h, _] => crate::engine::stem::parse(&crate::engine::tract::onnx_loader(), &path, None, *h).unwrap(),
@@ -768,7 +768,7 @@ mod tests {
     }
 
     /// The largest difference between the two models' first outputs on noise.
-    fn max_diff(a: TypedModel, b: TypedModel) -> f32 {
+    pub(in crate::engine) fn max_diff(a: TypedModel, b: TypedModel) -> f32 {
         let fact = a.input_fact(0).unwrap().clone();
         let shape: Vec<usize> = fact.shape.iter().map(|d| d.to_usize().unwrap()).collect();
         let x = Tensor::from_shape(&shape, &noise(shape.iter().product(), 5)).unwrap();

@@ -5,6 +5,7 @@
 pub mod decode;
 pub mod direct_conv;
 pub mod direct_matmul;
+pub mod direct_rows;
 pub mod manifest;
 pub mod postprocess;
 pub mod preprocess;
