@@ -1,7 +1,8 @@
 //! A stage run both ways in one process, alternating run by run: as tract
 //! optimises it alone, and with the engine's direct kernels: its 3x3
 //! convolutions as direct convolutions (`floorloc::engine::direct_conv`) and
-//! its products with constant weights unpacked (`direct_matmul`). Both with
+//! its products with constant weights unpacked (`direct_matmul`), its layer
+//! norms and softmaxes as one-pass row ops (`direct_rows`). Both with
 //! the stem rewritten where the file has one, as the engine does. Prints
 //! how many ops were replaced, the medians, their ratio and the largest
 //! difference between the two outputs. `--threads T`: both run on a
@@ -15,7 +16,9 @@
 //! An encoder's input is given by its side (the image is square); other
 //! stages' by each input's dims joined by `x`, in the file's input order.
 //! `--products`: the first way has the direct convolutions too, so that the
-//! comparison is of the products alone.
+//! comparison is of the products (and row ops) alone; `--rows`: the first
+//! way has the direct convolutions and products too, so that it is of the
+//! row ops alone.
 //! `--const I`: input I becomes a constant of the graph, as the engine
 //! folds a floorplan's tokens into the fusion stage (`... fusion.onnx
 //! 1x256x96 1x2304x96 --const 1`).
@@ -25,7 +28,7 @@ mod common;
 use std::time::Instant;
 
 use common::{bake_input, flag, load_typed, median, noise, parse_shapes, tune_heap};
-use floorloc::engine::{direct_conv, direct_matmul};
+use floorloc::engine::{direct_conv, direct_matmul, direct_rows};
 use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
@@ -56,10 +59,15 @@ fn main() -> TractResult<()> {
     let count = |f: fn(&TypedNode) -> bool| direct.nodes().iter().filter(|n| f(n)).count();
     let convs = count(|n| n.op_is::<direct_conv::DirectConv>());
     let products = count(|n| n.op_is::<direct_matmul::DirectMatMul>());
-    let products_only = args.iter().any(|a| a == "--products");
+    let rows = count(|n| n.op_is::<direct_rows::DirectRows>());
+    let rows_only = args.iter().any(|a| a == "--rows");
+    let products_only = rows_only || args.iter().any(|a| a == "--products");
     let plain = if products_only {
         let mut convs = typed.into_decluttered()?;
         direct_conv::rewrite(&mut convs)?;
+        if rows_only {
+            direct_matmul::rewrite(&mut convs)?;
+        }
         convs
     } else {
         typed
@@ -92,8 +100,14 @@ fn main() -> TractResult<()> {
     }
     let (ma, mb) = (median(ta), median(tb));
     println!(
-        "{file}: {convs} convolutions and {products} products direct; {} {ma:.3} ms, direct {mb:.3} ms (x{:.3}), {reps} alternating runs each on {threads} thread(s); outputs max abs diff {diff:.2e}",
-        if products_only { "convolutions direct, tract's products" } else { "tract's own" },
+        "{file}: {convs} convolutions, {products} products and {rows} row ops direct; {} {ma:.3} ms, direct {mb:.3} ms (x{:.3}), {reps} alternating runs each on {threads} thread(s); outputs max abs diff {diff:.2e}",
+        if rows_only {
+            "convolutions and products direct, tract's row ops"
+        } else if products_only {
+            "convolutions direct, tract's products"
+        } else {
+            "tract's own"
+        },
         mb / ma
     );
     Ok(())
