@@ -110,20 +110,6 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_SHED_MS", default_value_t = 1000)]
     pub shed_ms: u64,
 
-    /// While the inference threads that run frames side by side get less
-    /// than this share of a core each (their CPU time over the frames' wall
-    /// time, a moving average), one fewer runs at a time, and the admission
-    /// takes only what the rest can start; every 5 s one more is let run
-    /// again to see whether the cores are back. Two workers sharing what
-    /// something else leaves of two cores give little more throughput than
-    /// one, at up to twice the latency: at 10x overload on the 2-core
-    /// development host (the load generator on the same cores) the accepted
-    /// frames' p99 was 3-3.6x the unloaded p99 with both running
-    /// (docs/performance.md, twenty-second round). 0: every worker always
-    /// runs.
-    #[arg(long, env = "FLOORLOC_MIN_CPU_SHARE", default_value_t = 0.6)]
-    pub min_cpu_share: f64,
-
     /// The scheduling of the inference threads and the intra-op pool's
     /// (Linux). They can fill every core, and the threads that answer
     /// refusals, health checks and metrics scrapes must not wait behind them
@@ -273,9 +259,6 @@ impl Config {
         if !(0..=19).contains(&self.worker_niceness) {
             return fail("--worker-niceness must be 0..=19 (a lower priority only)");
         }
-        if !(0.0..=1.0).contains(&self.min_cpu_share) {
-            return fail("--min-cpu-share must be in [0, 1]");
-        }
         if !(1..=256).contains(&self.max_batch) {
             return fail("--max-batch must be 1..=256");
         }
@@ -348,7 +331,6 @@ mod tests {
         assert_eq!(c.metrics_listen.to_string(), "127.0.0.1:9464");
         assert_eq!(c.queue_capacity, 2);
         assert_eq!(c.shed_ms, 1000);
-        assert_eq!(c.min_cpu_share, 0.6);
         assert_eq!(c.intra_op_threads, 1);
         assert_eq!(c.plan_turns, 1);
         assert_eq!(c.worker_niceness, 5);

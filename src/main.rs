@@ -18,7 +18,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run the server.
-    Serve(Box<Config>),
+    Serve(Config),
     #[command(flatten)]
     Client(ClientCommand),
 }
@@ -35,7 +35,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Serve(config) => {
             floorloc::telemetry::init(config.log_format);
-            runtime.block_on(floorloc::run(*config)).map_err(|e| e.to_string())
+            runtime.block_on(floorloc::run(config)).map_err(|e| e.to_string())
         }
         Command::Client(command) => {
             runtime.block_on(floorloc::cli::run(&cli.connection, command)).map_err(|e| format!("{e:#}"))

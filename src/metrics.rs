@@ -18,7 +18,6 @@ pub struct Metrics {
     pub in_flight: IntGauge,
     pub rejected: IntCounterVec,
     pub batch_size: Histogram,
-    pub run_limit: IntGauge,
     pub sessions_active: IntGauge,
     pub cache_hits: IntCounter,
     pub cache_misses: IntCounter,
@@ -95,10 +94,6 @@ impl Metrics {
             batch_size: reg!(Histogram::with_opts(
                 HistogramOpts::new("floorloc_inference_batch_size", "Frames run together by a worker.")
                     .buckets(vec![1.0, 2.0, 4.0, 8.0, 16.0, 32.0])
-            )),
-            run_limit: reg!(IntGauge::new(
-                "floorloc_inference_run_limit",
-                "Inference threads allowed to run frames at once (fewer than the workers while they are starved of CPU)."
             )),
             sessions_active: reg!(IntGauge::new("floorloc_sessions_active", "Open LocalizeStream streams.")),
             cache_hits: reg!(IntCounter::new(

@@ -10,12 +10,8 @@
 //! Jobs whose caller went away (client cancel, deadline) are dropped before
 //! compute. Once every place has been taken, for a hold time only frames a
 //! worker can start at once are admitted (`shed`): under sustained overload
-//! the queue would only add its wait to every accepted frame. While the
-//! workers that run side by side are starved of CPU, fewer run at once
-//! (`gate`), and the admission counts only those as places a frame can
-//! start at.
+//! the queue would only add its wait to every accepted frame.
 
-mod gate;
 mod shed;
 mod worker;
 
@@ -32,7 +28,7 @@ use crate::engine::preprocess::{preprocess, Geometry};
 use crate::engine::{EngineError, Preprocessed, SharedEngine, Tokens};
 use crate::metrics::Metrics;
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PoolConfig {
     pub workers: usize,
     pub queue_capacity: usize,
@@ -43,9 +39,6 @@ pub struct PoolConfig {
     /// After a request finds every place taken, how long only frames that a
     /// worker can start at once are admitted (zero: never).
     pub shed_hold: Duration,
-    /// Below this share of a core for the workers that run side by side,
-    /// fewer run at once (`gate`; 0: never).
-    pub min_cpu_share: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -162,8 +155,8 @@ pub struct Pool {
     tx: std::sync::Mutex<Option<crossbeam_channel::Sender<Job>>>,
     permits: Arc<Semaphore>,
     capacity: usize,
+    queue_capacity: usize,
     shed: shed::Shedder,
-    gate: Arc<gate::Gate>,
     metrics: Arc<Metrics>,
     workers: std::sync::Mutex<Vec<JoinHandle<()>>>,
 }
@@ -174,8 +167,6 @@ impl Pool {
         let capacity = workers + config.queue_capacity;
         let priority = config.worker_priority;
         let (tx, rx) = crossbeam_channel::bounded(capacity);
-        let gate = Arc::new(gate::Gate::new(workers, config.min_cpu_share));
-        metrics.run_limit.set(workers as i64);
         let handles = (0..workers)
             .map(|i| {
                 let ctx = worker::Worker {
@@ -183,7 +174,6 @@ impl Pool {
                     rx: rx.clone(),
                     metrics: metrics.clone(),
                     max_batch: config.max_batch.max(1),
-                    gate: gate.clone(),
                 };
                 std::thread::Builder::new()
                     .name(format!("floorloc-infer-{i}"))
@@ -199,8 +189,8 @@ impl Pool {
             tx: std::sync::Mutex::new(Some(tx)),
             permits: Arc::new(Semaphore::new(capacity)),
             capacity,
+            queue_capacity: config.queue_capacity,
             shed: shed::Shedder::new(config.shed_hold, Instant::now()),
-            gate,
             metrics,
             workers: std::sync::Mutex::new(handles),
         }
@@ -214,10 +204,8 @@ impl Pool {
     pub fn admit(&self) -> Result<Permit, InferError> {
         let now = Instant::now();
         let available = self.permits.available_permits();
-        // every worker that may run busy while shedding (with all of them
-        // running, the available places are only the queue's)
-        let in_flight = self.capacity.saturating_sub(available);
-        if in_flight >= self.gate.limit() && !self.shed.may_queue(now) && !self.permits.is_closed() {
+        // every worker busy (available places are only the queue's) while shedding
+        if available <= self.queue_capacity && !self.shed.may_queue(now) && !self.permits.is_closed() {
             self.metrics.rejected.with_label_values(&["shedding"]).inc();
             return Err(InferError::Overloaded { in_flight: self.capacity - available });
         }

@@ -6,7 +6,6 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::Arc;
 use std::time::Instant;
 
-use super::gate::{thread_cpu_time, Gate};
 use super::{FrameJob, FrameOutput, InferError, Job, StageTimes, Work};
 use crate::engine::postprocess::postprocess;
 use crate::engine::{SharedEngine, Tokens};
@@ -17,7 +16,6 @@ pub(super) struct Worker {
     pub rx: crossbeam_channel::Receiver<Job>,
     pub metrics: Arc<Metrics>,
     pub max_batch: usize,
-    pub gate: Arc<Gate>,
 }
 
 type FrameReply = tokio::sync::oneshot::Sender<Result<FrameOutput, InferError>>;
@@ -33,10 +31,6 @@ impl Worker {
                     Err(_) => return, // the pool is shutting down and the queue is empty
                 },
             };
-            // leave to run it: while the workers are starved of CPU, fewer
-            // run at once and the job waits here for its turn
-            let _slot = self.gate.enter();
-            self.metrics.run_limit.set(self.gate.limit() as i64);
             match job.work {
                 Work::Floorplan(plan, reply) => {
                     if reply.is_closed() {
@@ -112,17 +106,7 @@ impl Worker {
             return;
         }
         self.metrics.batch_size.observe(ready.len() as f64);
-        // the CPU this thread gets while another worker runs beside it
-        let beside = self.gate.shared();
-        let (wall, cpu) = (Instant::now(), thread_cpu_time());
         let result = guard(|| self.run_frames(ready.iter().map(|(j, _, _, _)| j).collect()));
-        if let (true, Some(c0), Some(c1)) = (beside && self.gate.shared(), cpu, thread_cpu_time()) {
-            let wall = wall.elapsed().as_secs_f64();
-            if wall > 0.0 {
-                self.gate.observe((c1 - c0).as_secs_f64() / wall);
-                self.metrics.run_limit.set(self.gate.limit() as i64);
-            }
-        }
         match result {
             Ok(outputs) => {
                 for ((_, reply, queue, decode), (tokens, estimate, mut times)) in ready.into_iter().zip(outputs) {

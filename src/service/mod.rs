@@ -123,7 +123,6 @@ impl App {
                 max_batch: config.max_batch,
                 worker_priority: config.worker_priority(),
                 shed_hold: std::time::Duration::from_millis(config.shed_ms),
-                min_cpu_share: config.min_cpu_share,
             },
             metrics.clone(),
         );
