@@ -88,6 +88,8 @@ pub struct DirectConv {
     pub w: usize,
     packed: Arc<Vec<Vector>>,
     bias: Arc<Vec<f32>>,
+    /// Negative sums written as 0 (a ReLU right after, taken in).
+    relu: bool,
 }
 
 /// Equal where the geometry and the weights' bits are (tract compares ops
@@ -95,7 +97,8 @@ pub struct DirectConv {
 impl PartialEq for DirectConv {
     fn eq(&self, other: &Self) -> bool {
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        (self.cin, self.cout, self.stride, self.h, self.w) == (other.cin, other.cout, other.stride, other.h, other.w)
+        (self.cin, self.cout, self.stride, self.h, self.w, self.relu)
+            == (other.cin, other.cout, other.stride, other.h, other.w, other.relu)
             && bits(Vector::floats(&self.packed)) == bits(Vector::floats(&other.packed))
             && bits(&self.bias) == bits(&other.bias)
     }
@@ -120,7 +123,16 @@ impl DirectConv {
         if h == 0 || w == 0 || !available() {
             return None;
         }
-        let op = DirectConv { cin, cout, stride, h, w, packed: Arc::new(Vec::new()), bias: Arc::new(bias.to_vec()) };
+        let op = DirectConv {
+            cin,
+            cout,
+            stride,
+            h,
+            w,
+            packed: Arc::new(Vec::new()),
+            bias: Arc::new(bias.to_vec()),
+            relu: false,
+        };
         if cin == 0 || cout == 0 || cout % LANES != 0 || !(1..=2).contains(&stride) || op.out_w() < MAX_PIXELS {
             return None;
         }
@@ -141,6 +153,15 @@ impl DirectConv {
             }
         }
         Some(DirectConv { packed: Arc::new(packed), ..op })
+    }
+
+    /// The same with a ReLU after it taken in.
+    pub fn with_relu(self) -> Self {
+        DirectConv { relu: true, ..self }
+    }
+
+    pub fn relu(&self) -> bool {
+        self.relu
     }
 
     pub fn out_h(&self) -> usize {
@@ -342,8 +363,14 @@ mod avx2 {
             for oc in 0..op.cout {
                 // SAFETY: row oy of channel oc, inside the output (the caller's)
                 let dst = unsafe { std::slice::from_raw_parts_mut(out.add((oc * oh + oy) * ow), ow) };
-                for (ox, d) in dst.iter_mut().enumerate() {
-                    *d = row[ox * op.cout + oc];
+                if op.relu {
+                    for (ox, d) in dst.iter_mut().enumerate() {
+                        *d = row[ox * op.cout + oc].max(0.0);
+                    }
+                } else {
+                    for (ox, d) in dst.iter_mut().enumerate() {
+                        *d = row[ox * op.cout + oc];
+                    }
                 }
             }
         }
@@ -401,7 +428,8 @@ impl Op for DirectConv {
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!("{} -> {} channels, {}x{}, stride {}", self.cin, self.cout, self.h, self.w, self.stride)])
+        let relu = if self.relu { ", ReLU" } else { "" };
+        Ok(vec![format!("{} -> {} channels, {}x{}, stride {}{relu}", self.cin, self.cout, self.h, self.w, self.stride)])
     }
 
     op_as_typed_op!();
@@ -550,10 +578,17 @@ pub fn optimized(model: TypedModel) -> TractResult<TypedModel> {
     Ok(model)
 }
 
-/// Replaces every convolution of `model` that `DirectConv` serves; how many
-/// were replaced. Nothing where the CPU lacks AVX2 or FMA.
+/// Replaces every convolution of `model` that `DirectConv` serves, with
+/// the ReLU right after it where there is one; how many were replaced.
+/// Nothing where the CPU lacks AVX2 or FMA.
 pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
-    replace_each(model, |model, node| Ok(for_node(model, node)?.map(|op| (op, node.id))))
+    replace_each(model, |model, node| {
+        let Some(op) = for_node(model, node)? else { return Ok(None) };
+        Ok(Some(match super::direct_matmul::relu_after(model, node)? {
+            Some(relu) => (op.with_relu(), relu),
+            None => (op, node.id),
+        }))
+    })
 }
 
 /// The direct kernels' rewrite: for every node of `model` (in evaluation
@@ -585,6 +620,7 @@ pub(super) fn replace_each<O: TypedOp>(
 #[cfg(test)]
 pub(super) mod tests {
     use super::*;
+    use tract_onnx::tract_core::ops::binary::TypedBinOp;
 
     /// The convolution by its definition.
     fn reference(op: &DirectConv, weights: &[f32], bias: &[f32], x: &[f32]) -> Vec<f32> {
@@ -607,7 +643,7 @@ pub(super) mod tests {
                             }
                         }
                     }
-                    out[(oc * oh + oy) * ow + ox] = sum as f32;
+                    out[(oc * oh + oy) * ow + ox] = if op.relu { sum.max(0.0) as f32 } else { sum as f32 };
                 }
             }
         }
@@ -661,6 +697,8 @@ pub(super) mod tests {
             let bias = noise(cout, 3 * i as u64 + 2);
             let x = noise(2 * cin * h * w, 3 * i as u64 + 3);
             let op = DirectConv::new(cin, cout, stride, h, w, &weights, &bias).expect("served");
+            // every other one with a ReLU taken in
+            let op = if i % 2 == 1 { op.with_relu() } else { op };
             let out_len = cout * op.out_h() * op.out_w();
             let mut out = vec![f32::NAN; 2 * out_len];
             let mut scratch = Scratch::default();
@@ -708,6 +746,17 @@ pub(super) mod tests {
         assert_eq!(count(|n| n.op_is::<DirectConv>()), 6);
         // and none is left to tract (the stem is a 1x1 over its patches since stem.rs)
         assert_eq!(count(|n| n.op_as::<Conv>().is_some_and(|c| c.pool_spec.kernel_shape.as_slice() == [3, 3])), 0);
+        // the ReLU right after four of them taken in (the other two end in a
+        // residual sum before theirs), none left after a direct one
+        assert_eq!(count(|n| n.op_as::<DirectConv>().is_some_and(|c| c.relu())), 4);
+        let relu_after_direct = |n: &TypedNode| {
+            n.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<tract_onnx::tract_core::ops::math::Max>())
+                && n.inputs.iter().any(|i| typed.node(i.node).op_is::<DirectConv>())
+        };
+        assert_eq!(typed.nodes().iter().filter(|n| relu_after_direct(n)).count(), 0);
+        let (plain, direct) = crate::engine::direct_matmul::tests::stage("image_encoder.onnx", &[1, 3, 128, 128]);
+        let worst = crate::engine::direct_matmul::tests::max_diff(plain, direct);
+        assert!(worst < 1e-4, "max diff {worst}");
     }
 
     #[test]

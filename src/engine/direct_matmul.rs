@@ -597,7 +597,7 @@ fn bias_after(
 
 /// The node that takes the maximum of `node`'s output and a constant 0
 /// (a ReLU), its only use, without changing its shape.
-fn relu_after(model: &TypedModel, node: &TypedNode) -> TractResult<Option<usize>> {
+pub(super) fn relu_after(model: &TypedModel, node: &TypedNode) -> TractResult<Option<usize>> {
     let Some((succ, konst)) = binary_after::<Max>(model, node)? else { return Ok(None) };
     let zero = konst.len() == 1 && konst.cast_to_scalar::<f32>().is_ok_and(|v| v == 0.0);
     Ok(zero.then_some(succ))
@@ -605,7 +605,10 @@ fn relu_after(model: &TypedModel, node: &TypedNode) -> TractResult<Option<usize>
 
 /// `node`'s only use where it is the binary op `B` with a constant as its
 /// other input and the same output shape; that node and the constant.
-fn binary_after<B: BinMiniOp>(model: &TypedModel, node: &TypedNode) -> TractResult<Option<(usize, Arc<Tensor>)>> {
+pub(super) fn binary_after<B: BinMiniOp>(
+    model: &TypedModel,
+    node: &TypedNode,
+) -> TractResult<Option<(usize, Arc<Tensor>)>> {
     // a model output stays as it is (taking the next op in would compute it twice)
     if model.outputs.iter().any(|o| o.node == node.id) {
         return Ok(None);

@@ -32,10 +32,11 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
 use tract_onnx::tract_core::ops::element_wise::{ElementWiseMiniOp, ElementWiseOp};
-use tract_onnx::tract_core::ops::math::{Exp, Mul, Recip, Sub};
+use tract_onnx::tract_core::ops::math::{Add, Exp, Mul, Recip, Sub};
 use tract_onnx::tract_core::ops::nn::{LayerNorm, Reduce, Reducer};
 
 use super::direct_conv::available;
+use super::direct_matmul::binary_after;
 
 /// What is done to each row.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -51,6 +52,16 @@ pub enum RowOp {
 pub struct DirectRows {
     pub op: RowOp,
     pub len: usize,
+    /// A layer norm's scale and shift per value of a row (the products and
+    /// sums by constants right after it, taken in).
+    pub affine: Option<Arc<Affine>>,
+}
+
+/// `y * scale + shift`, value by value along a row.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Affine {
+    pub scale: Vec<f32>,
+    pub shift: Vec<f32>,
 }
 
 impl Eq for DirectRows {}
@@ -60,6 +71,10 @@ impl Eq for DirectRows {}
 const POOL_MIN_VALUES: usize = 1 << 16;
 
 impl DirectRows {
+    pub fn new(op: RowOp, len: usize) -> Self {
+        DirectRows { op, len, affine: None }
+    }
+
     /// `x`'s rows into `y` (both a whole number of rows).
     pub fn run(&self, x: &[f32], y: &mut [f32]) {
         assert!(self.len > 0 && x.len() % self.len == 0, "not a whole number of rows");
@@ -87,7 +102,7 @@ impl DirectRows {
         #[cfg(target_arch = "x86_64")]
         {
             // SAFETY: the op is made only where the CPU has AVX2 and FMA (`available`).
-            unsafe { avx2::rows(self.op, self.len, x, y) }
+            unsafe { avx2::rows(self.op, self.len, self.affine.as_deref(), x, y) }
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
@@ -101,15 +116,15 @@ impl DirectRows {
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::RowOp;
+    use super::{Affine, RowOp};
 
     const LANES: usize = 8;
 
     /// # Safety
     /// The CPU has AVX2 and FMA; `x` and `y` hold the same whole number of
-    /// rows of `len`.
+    /// rows of `len`; `affine`'s vectors have `len` values.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn rows(op: RowOp, len: usize, x: &[f32], y: &mut [f32]) {
+    pub(super) unsafe fn rows(op: RowOp, len: usize, affine: Option<&Affine>, x: &[f32], y: &mut [f32]) {
         // SAFETY (all calls): the CPU has AVX2 and FMA; the rows have `len` values
         unsafe {
             match (op, len.div_ceil(LANES)) {
@@ -121,7 +136,7 @@ mod avx2 {
                     for (x, y) in x.chunks_exact(len).zip(y.chunks_exact_mut(len)) {
                         match op {
                             RowOp::Softmax => softmax(x, y),
-                            RowOp::LayerNorm { eps } => layer_norm(x, y, eps),
+                            RowOp::LayerNorm { eps } => layer_norm(x, y, eps, affine),
                         }
                     }
                 }
@@ -243,7 +258,7 @@ mod avx2 {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn layer_norm(x: &[f32], y: &mut [f32], eps: f32) {
+    unsafe fn layer_norm(x: &[f32], y: &mut [f32], eps: f32, affine: Option<&Affine>) {
         let n = x.len() as f32;
         let (xp, yp) = (x.as_ptr(), y.as_mut_ptr());
         // SAFETY: as in softmax
@@ -263,7 +278,15 @@ mod avx2 {
             let iv = _mm256_set1_ps(1.0 / (hsum(q) / n + eps).sqrt());
             for (at, tail) in vectors(x.len()) {
                 let d = _mm256_sub_ps(load(xp.add(at), tail, mean), mv);
-                store(yp.add(at), tail, _mm256_mul_ps(d, iv));
+                let n = _mm256_mul_ps(d, iv);
+                let v = match affine {
+                    Some(a) => {
+                        let (sp, bp) = (a.scale.as_ptr().add(at), a.shift.as_ptr().add(at));
+                        _mm256_fmadd_ps(n, load(sp, tail, 0.0), load(bp, tail, 0.0))
+                    }
+                    None => n,
+                };
+                store(yp.add(at), tail, v);
             }
         }
     }
@@ -303,7 +326,8 @@ impl Op for DirectRows {
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!("{:?} over rows of {}", self.op, self.len)])
+        let affine = if self.affine.is_some() { ", scale and shift" } else { "" };
+        Ok(vec![format!("{:?} over rows of {}{affine}", self.op, self.len)])
     }
 
     op_as_typed_op!();
@@ -349,15 +373,41 @@ fn row_len(model: &TypedModel, outlet: OutletId) -> TractResult<Option<usize>> {
     Ok(fact.shape.last().and_then(|d| d.to_usize().ok()).filter(|&n| n > 0))
 }
 
-/// The op for a `LayerNorm` over the last axis without affine inputs.
-fn layer_norm_for(model: &TypedModel, node: &TypedNode) -> TractResult<Option<DirectRows>> {
+/// The op for a `LayerNorm` over the last axis without affine inputs, and
+/// the last node it takes in: a product by constants along the last axis
+/// right after it, then a sum of them (the scale and shift of a layer norm
+/// that is a stage's output, not folded into a next layer).
+fn layer_norm_for(model: &TypedModel, node: &TypedNode) -> TractResult<Option<(DirectRows, usize)>> {
     let Some(ln) = node.op_as::<LayerNorm>() else { return Ok(None) };
     let rank = model.outlet_fact(node.inputs[0])?.rank();
     if node.inputs.len() != 1 || ln.axis + 1 != rank {
         return Ok(None);
     }
     let Ok(eps) = ln.eps.cast_to_scalar::<f32>() else { return Ok(None) };
-    Ok(row_len(model, node.inputs[0])?.map(|len| DirectRows { op: RowOp::LayerNorm { eps }, len }))
+    let Some(len) = row_len(model, node.inputs[0])? else { return Ok(None) };
+    let mut op = DirectRows::new(RowOp::LayerNorm { eps }, len);
+    let Some((mul, scale)) = binary_after::<Mul>(model, node)? else { return Ok(Some((op, node.id))) };
+    let Some(scale) = along_rows(&scale, len)? else { return Ok(Some((op, node.id))) };
+    let (last, shift) = match binary_after::<Add>(model, model.node(mul))? {
+        Some((add, shift)) => match along_rows(&shift, len)? {
+            Some(shift) => (add, shift),
+            None => (mul, vec![0.0; len]),
+        },
+        None => (mul, vec![0.0; len]),
+    };
+    op.affine = Some(Arc::new(Affine { scale, shift }));
+    Ok(Some((op, last)))
+}
+
+/// A constant's `len` values where it is one value per position of a row
+/// (shape `[.., 1, len]`, 32-bit floats).
+fn along_rows(k: &Tensor, len: usize) -> TractResult<Option<Vec<f32>>> {
+    let shape = k.shape();
+    if k.datum_type() != f32::datum_type() || shape.last() != Some(&len) || shape.iter().rev().skip(1).any(|&d| d != 1)
+    {
+        return Ok(None);
+    }
+    Ok(Some(k.try_as_plain_ram()?.as_slice::<f32>()?.to_vec()))
 }
 
 fn element_wise_is<E: ElementWiseMiniOp>(node: &TypedNode) -> bool {
@@ -412,7 +462,7 @@ fn softmax_for(model: &TypedModel, node: &TypedNode) -> TractResult<Option<(Dire
     if mul.outputs[0].fact.shape != x.shape {
         return Ok(None);
     }
-    Ok(Some((DirectRows { op: RowOp::Softmax, len }, mul.id)))
+    Ok(Some((DirectRows::new(RowOp::Softmax, len), mul.id)))
 }
 
 /// Replaces every layer norm and softmax chain of a decluttered `model`
@@ -423,8 +473,8 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
         return Ok(0);
     }
     super::direct_conv::replace_each(model, |model, node| {
-        if let Some(op) = layer_norm_for(model, node)? {
-            return Ok(Some((op, node.id)));
+        if let Some(taken) = layer_norm_for(model, node)? {
+            return Ok(Some(taken));
         }
         softmax_for(model, node)
     })
@@ -482,7 +532,7 @@ mod tests {
             for op in [RowOp::Softmax, RowOp::LayerNorm { eps: 1e-5 }] {
                 let want = reference(op, len, &x);
                 let mut got = vec![f32::NAN; x.len()];
-                DirectRows { op, len }.run(&x, &mut got);
+                DirectRows::new(op, len).run(&x, &mut got);
                 let worst = worst_diff(&got, &want);
                 let tol = if op == RowOp::Softmax { 1e-6 } else { 2e-5 };
                 assert!(worst < tol, "{op:?} {rows}x{len}: {worst}");
@@ -497,7 +547,7 @@ mod tests {
         }
         let x = [0.5, f32::NEG_INFINITY, -1.0, f32::NEG_INFINITY, 2.0, 0.0, f32::NEG_INFINITY, -90.0, 1.0, 0.25];
         let mut y = [f32::NAN; 10];
-        DirectRows { op: RowOp::Softmax, len: 10 }.run(&x, &mut y);
+        DirectRows::new(RowOp::Softmax, 10).run(&x, &mut y);
         for i in [1, 3, 6] {
             assert_eq!(y[i], 0.0);
         }
@@ -513,7 +563,7 @@ mod tests {
         let (rows, len) = (1000, 96);
         let x = noise(rows * len, 9);
         for op in [RowOp::Softmax, RowOp::LayerNorm { eps: 1e-6 }] {
-            let op = DirectRows { op, len };
+            let op = DirectRows::new(op, len);
             let mut one = vec![f32::NAN; x.len()];
             op.run(&x, &mut one);
             let mut two = vec![f32::NAN; x.len()];
@@ -569,7 +619,7 @@ mod tests {
     fn softmax_for_takes_the_chain_over_the_last_axis_only() {
         let (m, sub) = chain(1, false);
         let (op, last) = softmax_for(&m, m.node(sub)).unwrap().expect("over the last axis");
-        assert_eq!((op, m.node(last).name.as_str()), (DirectRows { op: RowOp::Softmax, len: 6 }, "mul"));
+        assert_eq!((op, m.node(last).name.as_str()), (DirectRows::new(RowOp::Softmax, 6), "mul"));
         // over the first axis; the exponentials read by another node too
         for (axis, extra) in [(0, false), (1, true)] {
             let (m, sub) = chain(axis, extra);
@@ -586,5 +636,32 @@ mod tests {
         assert_eq!(direct.nodes().iter().filter(|n| n.op_is::<DirectRows>()).count(), 1);
         assert_eq!(direct.nodes().len(), 2, "the chain's maximum is left without readers and pruned");
         assert!(max_diff(m, direct) < 1e-6);
+    }
+
+    #[test]
+    fn a_layer_norms_scale_and_shift_are_taken_in() {
+        if !available() {
+            return;
+        }
+        // a row with a tail; the scale and shift value by value
+        let (rows, len) = (7, 20);
+        let x = noise(rows * len, 3);
+        let (scale, shift) = (noise(len, 4), noise(len, 5));
+        let affine = Some(Arc::new(Affine { scale: scale.clone(), shift: shift.clone() }));
+        let op = DirectRows { affine, ..DirectRows::new(RowOp::LayerNorm { eps: 1e-5 }, len) };
+        let mut got = vec![f32::NAN; x.len()];
+        op.run(&x, &mut got);
+        let want: Vec<f32> =
+            reference(op.op, len, &x).iter().enumerate().map(|(i, v)| v * scale[i % len] + shift[i % len]).collect();
+        assert!(worst_diff(&got, &want) < 2e-5);
+        // the image encoder's final layer norm (its output): replaced with
+        // its scale and shift, the stage's output now the op's
+        let (typed, direct) = stage("image_encoder.onnx", &[1, 3, 128, 128]);
+        let ops: Vec<&DirectRows> = direct.nodes().iter().filter_map(|n| n.op_as::<DirectRows>()).collect();
+        assert_eq!(ops.len(), 1);
+        assert!(ops[0].affine.as_ref().is_some_and(|a| a.scale.len() == 96 && a.scale.iter().any(|&v| v != 1.0)));
+        assert!(direct.node(direct.outputs[0].node).op_is::<DirectRows>());
+        let worst = max_diff(typed, direct);
+        assert!(worst < 1e-4, "max diff {worst}");
     }
 }
