@@ -55,6 +55,10 @@ pub struct DirectRows {
     /// A layer norm's scale and shift per value of a row (the products and
     /// sums by constants right after it, taken in).
     pub affine: Option<Arc<Affine>>,
+    /// A softmax whose rows lie along this axis of the input (not its
+    /// last), written out with that axis last: the input of a `MoveAxis`
+    /// that fed the chain, read in place.
+    pub moved: Option<usize>,
 }
 
 /// `y * scale + shift`, value by value along a row.
@@ -66,13 +70,44 @@ pub struct Affine {
 
 impl Eq for DirectRows {}
 
+/// The longest rows a moved softmax takes (their vectors held on the stack).
+const MOVED_MAX_LEN: usize = 32;
+
 /// Below this many values a tensor is done on the calling thread: handing
 /// rows to the intra-op pool costs more than they do.
 const POOL_MIN_VALUES: usize = 1 << 16;
 
 impl DirectRows {
     pub fn new(op: RowOp, len: usize) -> Self {
-        DirectRows { op, len, affine: None }
+        DirectRows { op, len, affine: None, moved: None }
+    }
+
+    /// The output's shape for an input of `shape`: the same, or with the
+    /// moved axis last.
+    fn out_shape<D: Clone>(&self, shape: &[D]) -> TVec<D> {
+        let mut out: TVec<D> = shape.into();
+        if let Some(axis) = self.moved {
+            let d = out.remove(axis);
+            out.push(d);
+        }
+        out
+    }
+
+    /// A moved softmax: `x` `[outer, len, inner]` into `y` `[outer, inner, len]`.
+    pub fn run_moved(&self, x: &[f32], inner: usize, y: &mut [f32]) {
+        assert!(self.op == RowOp::Softmax && self.len <= MOVED_MAX_LEN, "a moved softmax of at most 32 values a row");
+        assert!(inner > 0 && x.len() % (self.len * inner) == 0, "not a whole number of blocks");
+        assert_eq!(x.len(), y.len(), "output size");
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: the op is made only where the CPU has AVX2 and FMA (`available`).
+            unsafe { avx2::moved_softmax(self.len, inner, x, y) }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (x, y);
+            unreachable!("DirectRows is made only on x86-64");
+        }
     }
 
     /// `x`'s rows into `y` (both a whole number of rows).
@@ -291,6 +326,49 @@ mod avx2 {
         }
     }
 
+    /// Softmax along the middle axis of `x` `[outer, len, inner]`, 8 inner
+    /// positions at a time (their `len` values one vector each: no
+    /// horizontal sums), written to `y` `[outer, inner, len]`.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; `len <= 32`; `x` and `y` hold the same
+    /// whole number of `len * inner` blocks.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn moved_softmax(len: usize, inner: usize, x: &[f32], y: &mut [f32]) {
+        let mut e = [_mm256_setzero_ps(); 32];
+        let mut t = [[0f32; LANES]; 32];
+        for (xb, yb) in x.chunks_exact(len * inner).zip(y.chunks_exact_mut(len * inner)) {
+            for (i0, tail) in vectors(inner) {
+                let lanes = tail.unwrap_or(LANES);
+                // SAFETY: row l's lanes i0..i0+lanes lie in the block (the
+                // tail's others are masked)
+                unsafe {
+                    let mut m = _mm256_set1_ps(f32::NEG_INFINITY);
+                    for (l, v) in e.iter_mut().enumerate().take(len) {
+                        *v = load(xb.as_ptr().add(l * inner + i0), tail, 0.0);
+                        m = _mm256_max_ps(m, *v);
+                    }
+                    let mut s = _mm256_setzero_ps();
+                    for v in e.iter_mut().take(len) {
+                        *v = exp_neg(_mm256_sub_ps(*v, m));
+                        s = _mm256_add_ps(s, *v);
+                    }
+                    let inv = _mm256_div_ps(_mm256_set1_ps(1.0), s);
+                    for (v, t) in e.iter().zip(t.iter_mut()).take(len) {
+                        _mm256_storeu_ps(t.as_mut_ptr(), _mm256_mul_ps(*v, inv));
+                    }
+                }
+                // each inner position's row, written out whole
+                for lane in 0..lanes {
+                    let row = &mut yb[(i0 + lane) * len..][..len];
+                    for (l, v) in row.iter_mut().enumerate() {
+                        *v = t[l][lane];
+                    }
+                }
+            }
+        }
+    }
+
     /// e^x for x <= 0 (relative error ~1e-7; 0 below -87, so -inf gives 0):
     /// 2^k e^r with |r| <= ln 2 / 2 and a degree-6 polynomial, as
     /// `postprocess::exp_neg` lane by lane.
@@ -327,7 +405,8 @@ impl Op for DirectRows {
 
     fn info(&self) -> TractResult<Vec<String>> {
         let affine = if self.affine.is_some() { ", scale and shift" } else { "" };
-        Ok(vec![format!("{:?} over rows of {}{affine}", self.op, self.len)])
+        let moved = self.moved.map(|a| format!(", along axis {a}, written last")).unwrap_or_default();
+        Ok(vec![format!("{:?} over rows of {}{affine}{moved}", self.op, self.len)])
     }
 
     op_as_typed_op!();
@@ -338,14 +417,20 @@ impl EvalOp for DirectRows {
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let input = args_1!(inputs);
-        ensure!(input.shape().last() == Some(&self.len), "{} input {:?}", self.name(), input.shape());
+        let shape = input.shape();
+        let axis = self.moved.unwrap_or(shape.len().saturating_sub(1));
+        ensure!(shape.get(axis) == Some(&self.len), "{} input {:?}", self.name(), shape);
         let x = input.try_as_plain_ram()?;
         let x = x.as_slice::<f32>()?;
-        // SAFETY: every element is written by run (every row, every value).
-        let mut y = unsafe { Tensor::uninitialized::<f32>(input.shape())? };
+        // SAFETY: every element is written by run / run_moved (every row, every value).
+        let mut y = unsafe { Tensor::uninitialized::<f32>(&self.out_shape(shape))? };
         {
             let mut plain = y.try_as_plain_ram_mut()?;
-            self.run(x, plain.as_slice_mut::<f32>()?);
+            let out = plain.as_slice_mut::<f32>()?;
+            match self.moved {
+                Some(axis) => self.run_moved(x, shape[axis + 1..].iter().product(), out),
+                None => self.run(x, out),
+            }
         }
         Ok(tvec!(y.into_tvalue()))
     }
@@ -353,7 +438,7 @@ impl EvalOp for DirectRows {
 
 impl TypedOp for DirectRows {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        Ok(tvec!(f32::fact(inputs[0].shape.clone())))
+        Ok(tvec!(f32::fact(self.out_shape(&inputs[0].shape))))
     }
 
     fn cost(&self, inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
@@ -459,10 +544,39 @@ fn softmax_for(model: &TypedModel, node: &TypedNode) -> TractResult<Option<(Dire
     if !binary_is::<Mul>(mul) || mul.inputs.len() != 2 || !takes(exp.id) || !takes(recip.id) || !the_other {
         return Ok(None);
     }
-    if mul.outputs[0].fact.shape != x.shape {
+    // a chain replaced before (from its MoveAxis) is still there, unread
+    if mul.outputs[0].fact.shape != x.shape || (mul.outputs[0].successors.is_empty() && !is_output(mul.id)) {
         return Ok(None);
     }
     Ok(Some((DirectRows::new(RowOp::Softmax, len), mul.id)))
+}
+
+/// The op for a `MoveAxis` of an axis to the last place whose output is a
+/// softmax chain's input (`softmax_for`), and the chain's last node: the
+/// softmax read along that axis of the MoveAxis's input, in place, and
+/// written with the axis last, as the chain's output lies (fusion's yaw
+/// bins per cell: [12, 2304] moved to [2304, 12], 0.03-0.04 ms, then rows of
+/// 12, 0.06-0.09 ms).
+fn moved_softmax_for(model: &TypedModel, node: &TypedNode) -> TractResult<Option<(DirectRows, usize)>> {
+    let Some(AxisOp::Move(from, to)) = node.op_as::<AxisOp>() else { return Ok(None) };
+    let input = model.outlet_fact(node.inputs[0])?;
+    let rank = input.rank();
+    if *to + 1 != rank || *from + 1 >= rank || input.shape.iter().any(|d| d.to_usize().is_err()) {
+        return Ok(None);
+    }
+    for succ in &node.outputs[0].successors {
+        let sub = model.node(succ.node);
+        if sub.inputs.first() != Some(&OutletId::new(node.id, 0)) {
+            continue;
+        }
+        if let Some((op, last)) = softmax_for(model, sub)? {
+            if op.len > MOVED_MAX_LEN {
+                return Ok(None);
+            }
+            return Ok(Some((DirectRows { moved: Some(*from), ..op }, last)));
+        }
+    }
+    Ok(None)
 }
 
 /// Replaces every layer norm and softmax chain of a decluttered `model`
@@ -474,6 +588,9 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
     }
     super::direct_conv::replace_each(model, |model, node| {
         if let Some(taken) = layer_norm_for(model, node)? {
+            return Ok(Some(taken));
+        }
+        if let Some(taken) = moved_softmax_for(model, node)? {
             return Ok(Some(taken));
         }
         softmax_for(model, node)
@@ -663,5 +780,59 @@ mod tests {
         assert!(direct.node(direct.outputs[0].node).op_is::<DirectRows>());
         let worst = max_diff(typed, direct);
         assert!(worst < 1e-4, "max diff {worst}");
+    }
+
+    #[test]
+    fn a_moved_softmax_reads_its_axis_in_place_and_writes_it_last() {
+        if !available() {
+            return;
+        }
+        // [outer 3, len 12, inner 21]: 2 whole vectors of inner positions and a tail of 5
+        let (outer, len, inner) = (3, 12, 21);
+        let x: Vec<f32> = noise(outer * len * inner, 17).iter().map(|v| v * 6.0).collect();
+        let op = DirectRows { moved: Some(1), ..DirectRows::new(RowOp::Softmax, len) };
+        let mut got = vec![f32::NAN; x.len()];
+        op.run_moved(&x, inner, &mut got);
+        // the input moved by hand, then the softmax over its rows
+        let mut moved = vec![0.0; x.len()];
+        for o in 0..outer {
+            for l in 0..len {
+                for i in 0..inner {
+                    moved[(o * inner + i) * len + l] = x[(o * len + l) * inner + i];
+                }
+            }
+        }
+        assert!(worst_diff(&got, &reference(RowOp::Softmax, len, &moved)) < 1e-6);
+    }
+
+    #[test]
+    fn fusions_yaw_bins_softmax_is_read_in_place_and_answers_alike() {
+        if !available() {
+            return;
+        }
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny/fusion.onnx");
+        let mut model = crate::engine::tract::onnx_loader().model_for_path(&path).unwrap();
+        let shapes = [[1, 256, 96], [1, 2304, 96]];
+        for (i, shape) in shapes.iter().enumerate() {
+            model.set_input_fact(i, f32::fact(shape).into()).unwrap();
+        }
+        let typed = model.into_typed().unwrap();
+        let direct = crate::engine::direct_conv::rewritten(typed.clone()).unwrap();
+        let moved: Vec<&DirectRows> =
+            direct.nodes().iter().filter_map(|n| n.op_as::<DirectRows>()).filter(|d| d.moved.is_some()).collect();
+        assert_eq!(moved.len(), 1, "the per-cell yaw bins");
+        assert_eq!(moved[0].len, 12);
+        let inputs: TVec<TValue> = shapes
+            .iter()
+            .enumerate()
+            .map(|(i, s)| Tensor::from_shape(s, &noise(s.iter().product(), 30 + i as u64)).unwrap().into())
+            .collect();
+        let run = |m: TypedModel| m.into_optimized().unwrap().into_runnable().unwrap().run(inputs.clone()).unwrap();
+        let (a, b) = (run(typed), run(direct));
+        for (a, b) in a.iter().zip(&b) {
+            let (a, b) = (a.try_as_plain_ram().unwrap(), b.try_as_plain_ram().unwrap());
+            let worst = worst_diff(a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap());
+            assert!(worst < 1e-4, "max diff {worst}");
+        }
     }
 }
