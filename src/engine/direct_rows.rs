@@ -61,14 +61,14 @@ pub struct DirectRows {
     pub moved: Option<usize>,
 }
 
+impl Eq for DirectRows {}
+
 /// `y * scale + shift`, value by value along a row.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Affine {
     pub scale: Vec<f32>,
     pub shift: Vec<f32>,
 }
-
-impl Eq for DirectRows {}
 
 /// The longest rows a moved softmax takes (their vectors held on the stack).
 const MOVED_MAX_LEN: usize = 32;
@@ -473,13 +473,12 @@ fn layer_norm_for(model: &TypedModel, node: &TypedNode) -> TractResult<Option<(D
     let mut op = DirectRows::new(RowOp::LayerNorm { eps }, len);
     let Some((mul, scale)) = binary_after::<Mul>(model, node)? else { return Ok(Some((op, node.id))) };
     let Some(scale) = along_rows(&scale, len)? else { return Ok(Some((op, node.id))) };
-    let (last, shift) = match binary_after::<Add>(model, model.node(mul))? {
-        Some((add, shift)) => match along_rows(&shift, len)? {
-            Some(shift) => (add, shift),
-            None => (mul, vec![0.0; len]),
-        },
-        None => (mul, vec![0.0; len]),
+    // the sum after the product, where it adds one constant per position too
+    let shift = match binary_after::<Add>(model, model.node(mul))? {
+        Some((add, k)) => along_rows(&k, len)?.map(|shift| (add, shift)),
+        None => None,
     };
+    let (last, shift) = shift.unwrap_or_else(|| (mul, vec![0.0; len]));
     op.affine = Some(Arc::new(Affine { scale, shift }));
     Ok(Some((op, last)))
 }
