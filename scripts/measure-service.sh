@@ -8,7 +8,12 @@
 #   concurrency-4 rate (refusal latency, p99 of what is taken, RSS before
 #   and after).
 # Server flags come from the environment (FLOORLOC_WORKERS, FLOORLOC_MAX_BATCH,
-# FLOORLOC_QUEUE_CAPACITY, ...). Results: one JSON per case in $OUT_DIR.
+# FLOORLOC_QUEUE_CAPACITY, FLOORLOC_INFERENCE_CPUS, ...). LOADGEN_CPUS keeps
+# the load generator to those CPUs (taskset -c): on a small host that is as
+# near as loopback comes to a client on another machine, e.g. LOADGEN_CPUS=0
+# FLOORLOC_INFERENCE_CPUS=1 on 2 cores (the server's network threads share
+# CPU 0 with the load generator, the model has CPU 1).
+# Results: one JSON per case in $OUT_DIR.
 #   scripts/measure-service.sh [OUT_DIR] [BUNDLE]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,7 +28,9 @@ target/release/floorloc serve --listen "127.0.0.1:$port" --metrics-listen "127.0
   --data-dir "$data" --model "$bundle" >"$out/server.log" 2>&1 &
 server=$!
 trap 'kill $server 2>/dev/null; wait $server 2>/dev/null; rm -rf "$data"' EXIT
-lt() { target/release/floorloc-loadtest --target "http://127.0.0.1:$port" --quiet --json "$@"; }
+pin=()
+if [ -n "${LOADGEN_CPUS:-}" ]; then pin=(taskset -c "$LOADGEN_CPUS"); fi
+lt() { "${pin[@]}" target/release/floorloc-loadtest --target "http://127.0.0.1:$port" --quiet --json "$@"; }
 rss() { awk '/VmRSS/ {print $2}' "/proc/$server/status"; }
 # The port answers once the model is loaded; PutFloorplan then encodes the plan.
 plan=examples/demo/floorplan.png

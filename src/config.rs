@@ -49,9 +49,25 @@ pub struct Config {
     pub model: PathBuf,
 
     /// Inference threads. Each runs one frame (or batch) at a time on one
-    /// core; default: the number of cores.
+    /// core; default: the number of cores (with `--inference-cpus`, of
+    /// those CPUs).
     #[arg(long, env = "FLOORLOC_WORKERS")]
     pub workers: Option<usize>,
+
+    /// CPUs for the model alone (Linux), as `taskset -c` writes them: `1`,
+    /// `2-15`. Each inference worker is kept to one of them in turn, the
+    /// intra-op pool to all of them, and the threads that answer requests
+    /// (network, refusals, health, metrics, floorplan decoding) to the
+    /// other CPUs this process may use, so a storm of requests it refuses
+    /// does not take the CPU from the frames it took. Measured on 2 cores
+    /// with `1` and the load generator on CPU 0 (docs/performance.md,
+    /// twenty-third round): at 10x the sustainable rate the accepted
+    /// frames' p99 was 0.74-1.25x the unloaded p99 against 5.7-5.9x
+    /// unpinned, with more of them answered (129-178 frames/s against
+    /// 108-122), but one core runs the model: a closed loop of 4 streams
+    /// got 144-212 frames/s against 326-334. Default: unpinned.
+    #[arg(long, env = "FLOORLOC_INFERENCE_CPUS")]
+    pub inference_cpus: Option<crate::affinity::CpuList>,
 
     /// Threads of one pool for the model's larger matrix products, shared
     /// by all workers; 1 (the default) runs every stage on its worker's own
@@ -105,8 +121,11 @@ pub struct Config {
     /// many milliseconds only frames that a worker can start at once are
     /// taken (the rest are refused as at capacity): under sustained overload
     /// the queue only adds its wait to every accepted frame. The hold is
-    /// renewed only by running full again, so streams within capacity keep
-    /// the queue. 0 turns shedding off.
+    /// renewed by running full again, or when it ends with more requests
+    /// refused during it than taken (and than the pipeline has places):
+    /// demand still above twice what the workers finish. A burst, or
+    /// streams that back off when refused, get the queue back. 0 turns
+    /// shedding off.
     #[arg(long, env = "FLOORLOC_SHED_MS", default_value_t = 1000)]
     pub shed_ms: u64,
 
@@ -281,6 +300,7 @@ impl Config {
         if !(self.shutdown_grace_secs.is_finite() && self.shutdown_grace_secs >= 0.0) {
             return fail("--shutdown-grace-secs must be >= 0");
         }
+        self.cpu_layout()?;
         if !self.model.join("manifest.json").is_file() {
             return Err(ConfigError(format!("--model {}: no manifest.json there", self.model.display())));
         }
@@ -288,7 +308,15 @@ impl Config {
     }
 
     pub fn workers(&self) -> usize {
-        self.workers.unwrap_or_else(cores)
+        self.workers.unwrap_or_else(|| self.inference_cpus.as_ref().map_or_else(cores, |c| c.len()))
+    }
+
+    /// Where the server's threads run, when `--inference-cpus` says.
+    pub fn cpu_layout(&self) -> Result<Option<crate::affinity::CpuLayout>, ConfigError> {
+        self.inference_cpus
+            .as_ref()
+            .map(|cpus| crate::affinity::CpuLayout::for_this_process(cpus).map_err(ConfigError))
+            .transpose()
     }
 
     pub fn floorplan_limits(&self) -> ImageLimits {
@@ -360,5 +388,29 @@ mod tests {
         c.worker_niceness = 5;
         c.ambiguity_ratio = 0.0;
         assert!(c.validate().unwrap_err().to_string().contains("--ambiguity-ratio"));
+        c.ambiguity_ratio = 0.5;
+        c.inference_cpus = Some(crate::affinity::CpuList::new(vec![crate::affinity::MAX_CPUS - 1]));
+        let err = c.validate().unwrap_err().to_string();
+        assert!(err.contains("--inference-cpus 1023: CPU 1023 is not one this process may run on"), "{err}");
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn inference_cpus_set_the_default_worker_count_and_split_the_cpus() {
+        let allowed = crate::affinity::allowed().unwrap();
+        let mut c = Config::for_paths("m", "d");
+        assert_eq!(c.cpu_layout().unwrap(), None, "unpinned by default");
+        assert_eq!(c.workers(), cores());
+        c.inference_cpus = Some(allowed.clone());
+        assert!(c.cpu_layout().unwrap_err().to_string().contains("takes every CPU"));
+        if allowed.len() >= 2 {
+            let last = allowed.nth_wrapping(allowed.len() - 1);
+            c.inference_cpus = Some(last.clone());
+            let layout = c.cpu_layout().unwrap().unwrap();
+            assert_eq!((layout.inference, layout.network), (last.clone(), allowed.without(&last)));
+            assert_eq!(c.workers(), 1, "one worker per CPU of the model's");
+            c.workers = Some(3);
+            assert_eq!(c.workers(), 3, "an explicit count wins");
+        }
     }
 }

@@ -3,6 +3,7 @@
 //! `main.rs` parses the configuration and calls [`run`]; tests build an
 //! [`service::App`] and call [`serve`] on a listener bound to port 0.
 
+pub mod affinity;
 pub mod auth;
 pub mod cli;
 pub mod config;

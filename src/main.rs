@@ -18,14 +18,32 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run the server.
-    Serve(Config),
+    Serve(Box<Config>),
     #[command(flatten)]
     Client(ClientCommand),
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+    // With --inference-cpus the runtime's threads (workers and blocking
+    // pool) keep to the CPUs the model leaves.
+    let mut builder = tokio::runtime::Builder::new_multi_thread();
+    if let Command::Serve(config) = &cli.command {
+        match config.cpu_layout() {
+            Ok(Some(layout)) => {
+                let network = layout.network;
+                builder
+                    .worker_threads(network.len())
+                    .on_thread_start(move || floorloc::affinity::pin_or_warn(&network, "runtime thread"));
+            }
+            Ok(None) => {}
+            Err(e) => {
+                eprintln!("floorloc: {e}");
+                return std::process::ExitCode::FAILURE;
+            }
+        }
+    }
+    let runtime = match builder.enable_all().build() {
         Ok(r) => r,
         Err(e) => {
             eprintln!("floorloc: cannot start the async runtime: {e}");
@@ -35,7 +53,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Serve(config) => {
             floorloc::telemetry::init(config.log_format);
-            runtime.block_on(floorloc::run(config)).map_err(|e| e.to_string())
+            runtime.block_on(floorloc::run(*config)).map_err(|e| e.to_string())
         }
         Command::Client(command) => {
             runtime.block_on(floorloc::cli::run(&cli.connection, command)).map_err(|e| format!("{e:#}"))

@@ -172,11 +172,16 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     let model = config.model.clone();
     let started = std::time::Instant::now();
     let (threads, priority, fold) = (config.intra_op_threads, config.worker_priority(), config.fold_floorplans);
-    // Loaded on a thread of its own, lowered like the inference threads: the
-    // intra-op pool's threads start here and inherit its priority (the
-    // blocking pool's threads go on serving floorplan decoding and storage at full priority).
+    let cpus = config.inference_cpus.clone();
+    // Loaded on a thread of its own, lowered (and kept to the model's CPUs)
+    // like the inference threads: the intra-op pool's threads start here and
+    // inherit both (the blocking pool's threads go on serving floorplan
+    // decoding and storage at full priority, on the other CPUs).
     let (loaded_tx, loaded) = tokio::sync::oneshot::channel();
     std::thread::Builder::new().name("floorloc-load".into()).spawn(move || {
+        if let Some(cpus) = &cpus {
+            crate::affinity::pin_or_warn(cpus, "intra-op pool");
+        }
         crate::infer::lower_priority(priority);
         let _ = loaded_tx
             .send(TractEngine::load(&model).map(|e| e.with_intra_op_threads(threads).with_folded_floorplans(fold)));
@@ -216,6 +221,7 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
         metrics = %metrics_listener.local_addr()?,
         workers = config.workers(),
         intra_op_threads = config.intra_op_threads,
+        inference_cpus = %config.inference_cpus.as_ref().map_or("unpinned".into(), |c| c.to_string()),
         floorplans = app.registry.len(),
         "floorloc listening"
     );

@@ -1,6 +1,7 @@
 //! Every status code of the design, provoked through the real server and
 //! the generated client, with the fake engine (the model is not the point
-//! here). After each failure the server still answers.
+//! here). After each failure the server still answers. Also where
+//! `--inference-cpus` runs the frames.
 
 mod common;
 
@@ -359,5 +360,31 @@ async fn sequence_frames_used_grows_and_is_capped() {
     // The fake aggregator writes the frame count into the peak's column.
     let xs: Vec<f64> = answers.iter().map(|a| a.result.as_ref().unwrap().pose.as_ref().unwrap().x_px).collect();
     assert_eq!(xs, [1.5, 2.5, 3.5, 3.5, 3.5, 3.5]);
+    server.stop().await;
+}
+
+#[cfg(target_os = "linux")]
+#[tokio::test]
+async fn with_inference_cpus_the_frames_run_on_those_cpus() {
+    let allowed = floorloc::affinity::allowed().unwrap();
+    if allowed.len() < 2 {
+        eprintln!("one CPU here: nothing to split");
+        return;
+    }
+    let last = allowed.nth_wrapping(allowed.len() - 1);
+    let dir = tempfile::tempdir().unwrap();
+    let (engine, _gate) = FakeEngine::new();
+    let mut config = data_config("unused".into(), dir.path());
+    config.inference_cpus = Some(last.clone());
+    config.workers = None;
+    assert_eq!(config.workers(), 1, "one worker per CPU of the model's");
+    let server = TestServer::start(config, engine.clone()).await;
+    server.serving().await;
+    let mut fp = server.floorplans().await;
+    fp.put_floorplan(put(png(64, 64, [9, 9, 9]), 10.0)).await.unwrap();
+    let mut loc = server.localization().await;
+    loc.localize(localize(png(16, 16, [5, 5, 5]))).await.unwrap();
+    assert_eq!(engine.frame_cpus.lock().unwrap().clone(), Some(last));
+    assert_eq!(floorloc::affinity::allowed().unwrap(), allowed, "the test's own thread is not pinned");
     server.stop().await;
 }

@@ -28,7 +28,7 @@ use crate::engine::preprocess::{preprocess, Geometry};
 use crate::engine::{EngineError, Preprocessed, SharedEngine, Tokens};
 use crate::metrics::Metrics;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PoolConfig {
     pub workers: usize,
     pub queue_capacity: usize,
@@ -39,6 +39,8 @@ pub struct PoolConfig {
     /// After a request finds every place taken, how long only frames that a
     /// worker can start at once are admitted (zero: never).
     pub shed_hold: Duration,
+    /// Worker `i` is kept to the `i`-th of these CPUs, in turn (None: unpinned).
+    pub cpus: Option<crate::affinity::CpuList>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -169,6 +171,7 @@ impl Pool {
         let (tx, rx) = crossbeam_channel::bounded(capacity);
         let handles = (0..workers)
             .map(|i| {
+                let cpu = config.cpus.as_ref().map(|c| c.nth_wrapping(i));
                 let ctx = worker::Worker {
                     engine: engine.clone(),
                     rx: rx.clone(),
@@ -178,6 +181,9 @@ impl Pool {
                 std::thread::Builder::new()
                     .name(format!("floorloc-infer-{i}"))
                     .spawn(move || {
+                        if let Some(cpu) = &cpu {
+                            crate::affinity::pin_or_warn(cpu, "inference thread");
+                        }
                         lower_priority(priority);
                         ctx.run()
                     })
@@ -190,7 +196,7 @@ impl Pool {
             permits: Arc::new(Semaphore::new(capacity)),
             capacity,
             queue_capacity: config.queue_capacity,
-            shed: shed::Shedder::new(config.shed_hold, Instant::now()),
+            shed: shed::Shedder::new(config.shed_hold, capacity, Instant::now()),
             metrics,
             workers: std::sync::Mutex::new(handles),
         }
@@ -206,17 +212,20 @@ impl Pool {
         let available = self.permits.available_permits();
         // every worker busy (available places are only the queue's) while shedding
         if available <= self.queue_capacity && !self.shed.may_queue(now) && !self.permits.is_closed() {
+            self.shed.refused();
             self.metrics.rejected.with_label_values(&["shedding"]).inc();
             return Err(InferError::Overloaded { in_flight: self.capacity - available });
         }
         match self.permits.clone().try_acquire_owned() {
             Ok(permit) => {
+                self.shed.taken();
                 self.metrics.in_flight.inc();
                 Ok(Permit { permit: Some(permit), metrics: self.metrics.clone() })
             }
             Err(tokio::sync::TryAcquireError::Closed) => Err(InferError::ShuttingDown),
             Err(tokio::sync::TryAcquireError::NoPermits) => {
                 self.shed.ran_full(now);
+                self.shed.refused();
                 self.metrics.rejected.with_label_values(&["overloaded"]).inc();
                 Err(InferError::Overloaded { in_flight: self.capacity })
             }

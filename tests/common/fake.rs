@@ -11,6 +11,8 @@ use floorloc::engine::{Engine, EngineError, FusionOutput, ModelSpec, Preprocesse
 pub struct FakeEngine {
     spec: ModelSpec,
     gate: Arc<Gate>,
+    /// The CPUs the thread that last encoded a frame could run on.
+    pub frame_cpus: Mutex<Option<floorloc::affinity::CpuList>>,
 }
 
 #[derive(Default)]
@@ -90,7 +92,7 @@ impl FakeEngine {
             kappa_scale: 64.0,
             kappa_offset: 0.01,
         };
-        (Arc::new(FakeEngine { spec, gate: gate.clone() }), gate)
+        (Arc::new(FakeEngine { spec, gate: gate.clone(), frame_cpus: Mutex::new(None) }), gate)
     }
 }
 
@@ -106,6 +108,7 @@ impl Engine for FakeEngine {
 
     fn encode_images(&self, frames: &[&Preprocessed]) -> Result<Vec<Tokens>, EngineError> {
         self.gate.pass();
+        *self.frame_cpus.lock().unwrap() = floorloc::affinity::allowed().ok();
         Ok(frames
             .iter()
             .map(|f| Tokens::new(4, 4, vec![f.data.iter().sum::<f32>() / f.data.len() as f32; 16]))

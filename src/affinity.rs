@@ -1,0 +1,256 @@
+//! CPU affinity: the model on CPUs of its own, the network threads on the rest.
+//!
+//! Under overload the async runtime's threads answer thousands of refusals
+//! a second, and wherever they run they take the CPU from the inference
+//! threads (which yield to them: `--worker-scheduling`). With
+//! `--inference-cpus` each inference worker is kept to one CPU of the list,
+//! the intra-op pool to the list, and the runtime's threads (network,
+//! refusals, health, metrics, floorplan decoding) to the CPUs the process
+//! may use outside it. Measured on 2 cores with the model on CPU 1 and
+//! the load generator beside the network threads on CPU 0
+//! (docs/performance.md, twenty-third round): at 10x the sustainable rate
+//! the accepted frames' p99 was 0.74-1.25x the unloaded p99, against
+//! 5.7-5.9x unpinned, for about half the closed-loop throughput (one core
+//! runs the model instead of two).
+
+use std::fmt;
+use std::str::FromStr;
+
+/// A set of CPU numbers, ascending, without repeats.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CpuList(Vec<usize>);
+
+/// Linux's fixed-size `cpu_set_t` holds CPUs 0..1024.
+pub const MAX_CPUS: usize = 1024;
+
+impl CpuList {
+    pub fn new(mut cpus: Vec<usize>) -> Self {
+        cpus.sort_unstable();
+        cpus.dedup();
+        CpuList(cpus)
+    }
+
+    pub fn cpus(&self) -> &[usize] {
+        &self.0
+    }
+
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    pub fn contains(&self, cpu: usize) -> bool {
+        self.0.binary_search(&cpu).is_ok()
+    }
+
+    /// The CPUs of `self` not in `other`.
+    pub fn without(&self, other: &CpuList) -> CpuList {
+        CpuList(self.0.iter().copied().filter(|&c| !other.contains(c)).collect())
+    }
+
+    /// The one-CPU list a worker numbered `index` is kept to (round robin).
+    pub fn nth_wrapping(&self, index: usize) -> CpuList {
+        CpuList(vec![self.0[index % self.0.len()]])
+    }
+}
+
+impl fmt::Display for CpuList {
+    /// As `taskset -c` and `/proc/*/status` write it: `0-3,6`.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let mut i = 0;
+        while i < self.0.len() {
+            let start = self.0[i];
+            let mut end = start;
+            while i + 1 < self.0.len() && self.0[i + 1] == end + 1 {
+                i += 1;
+                end += 1;
+            }
+            if start != self.0[0] {
+                f.write_str(",")?;
+            }
+            if end == start {
+                write!(f, "{start}")?;
+            } else {
+                write!(f, "{start}-{end}")?;
+            }
+            i += 1;
+        }
+        Ok(())
+    }
+}
+
+impl FromStr for CpuList {
+    type Err = String;
+
+    /// `1`, `2-15`, `0,2,4-7`: CPU numbers and inclusive ranges.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let number = |t: &str| {
+            let t = t.trim();
+            let n: usize =
+                t.parse().map_err(|_| format!("`{t}` is not a CPU number (the list reads like 1 or 2-15,17)"))?;
+            if n >= MAX_CPUS {
+                return Err(format!("CPU {n} is beyond the {MAX_CPUS} CPUs an affinity mask holds"));
+            }
+            Ok(n)
+        };
+        let mut cpus = Vec::new();
+        for part in s.split(',') {
+            match part.split_once('-') {
+                Some((a, b)) => {
+                    let (a, b) = (number(a)?, number(b)?);
+                    if a > b {
+                        return Err(format!("the range {a}-{b} runs backwards"));
+                    }
+                    cpus.extend(a..=b);
+                }
+                None => cpus.push(number(part)?),
+            }
+        }
+        Ok(CpuList::new(cpus))
+    }
+}
+
+/// Where the server's threads run: the model's CPUs and the others'.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CpuLayout {
+    pub inference: CpuList,
+    pub network: CpuList,
+}
+
+impl CpuLayout {
+    /// Splits the CPUs this process may use (`allowed`) into the model's and
+    /// the rest; each side needs one at least.
+    pub fn split(allowed: &CpuList, inference: &CpuList) -> Result<CpuLayout, String> {
+        if let Some(cpu) = inference.cpus().iter().find(|&&c| !allowed.contains(c)) {
+            return Err(format!(
+                "--inference-cpus {inference}: CPU {cpu} is not one this process may run on ({allowed})"
+            ));
+        }
+        let network = allowed.without(inference);
+        if network.is_empty() {
+            return Err(format!(
+                "--inference-cpus {inference} takes every CPU this process may run on ({allowed}); leave one at \
+                 least for the threads that answer requests"
+            ));
+        }
+        Ok(CpuLayout { inference: inference.clone(), network })
+    }
+
+    /// [`CpuLayout::split`] of the CPUs this process may run on now.
+    pub fn for_this_process(inference: &CpuList) -> Result<CpuLayout, String> {
+        let allowed = allowed().map_err(|e| format!("--inference-cpus: cannot read this process's CPUs: {e}"))?;
+        CpuLayout::split(&allowed, inference)
+    }
+}
+
+/// The CPUs the calling thread may run on.
+#[cfg(target_os = "linux")]
+pub fn allowed() -> std::io::Result<CpuList> {
+    // SAFETY: a zeroed cpu_set_t is an empty set; the call writes at most its size.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(CpuList((0..MAX_CPUS).filter(|&c| libc::CPU_ISSET(c, &set)).collect()))
+    }
+}
+
+/// Keeps the calling thread (and the threads it starts from now on) to `cpus`.
+#[cfg(target_os = "linux")]
+pub fn pin_current_thread(cpus: &CpuList) -> std::io::Result<()> {
+    // SAFETY: as above; pid 0 is the calling thread; every CPU is < MAX_CPUS (parsing checks it).
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for &c in cpus.cpus() {
+            libc::CPU_SET(c, &mut set);
+        }
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+    }
+    Ok(())
+}
+
+#[cfg(not(target_os = "linux"))]
+pub fn allowed() -> std::io::Result<CpuList> {
+    Err(std::io::Error::new(std::io::ErrorKind::Unsupported, "CPU affinity is set on Linux only"))
+}
+
+#[cfg(not(target_os = "linux"))]
+pub fn pin_current_thread(_cpus: &CpuList) -> std::io::Result<()> {
+    Err(std::io::Error::new(std::io::ErrorKind::Unsupported, "CPU affinity is set on Linux only"))
+}
+
+/// [`pin_current_thread`], a failure logged: the thread runs on unpinned.
+pub fn pin_or_warn(cpus: &CpuList, what: &str) {
+    if let Err(e) = pin_current_thread(cpus) {
+        tracing::warn!(cpus = %cpus, error = %e, "could not keep the {what} to its CPUs");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn list(s: &str) -> CpuList {
+        s.parse().unwrap()
+    }
+
+    #[test]
+    fn lists_parse_as_taskset_writes_them_and_print_back() {
+        assert_eq!(list("1").cpus(), &[1]);
+        assert_eq!(list("0,2,4-7").cpus(), &[0, 2, 4, 5, 6, 7]);
+        assert_eq!(list(" 3 , 1-2,2").cpus(), &[1, 2, 3], "sorted, repeats dropped, spaces allowed");
+        assert_eq!(list("0,2,4-7").to_string(), "0,2,4-7");
+        assert_eq!(list("5,1-3,9").to_string(), "1-3,5,9");
+        assert_eq!(list("1023").cpus(), &[1023]);
+    }
+
+    #[test]
+    fn bad_lists_say_what_is_wrong() {
+        let err = |s: &str| s.parse::<CpuList>().unwrap_err();
+        assert!(err("").contains("is not a CPU number"));
+        assert!(err("a").contains("`a` is not a CPU number"));
+        assert!(err("1,,2").contains("is not a CPU number"));
+        assert!(err("-1").contains("is not a CPU number"));
+        assert!(err("3-1").contains("runs backwards"));
+        assert!(err("1024").contains("beyond the 1024 CPUs"));
+    }
+
+    #[test]
+    fn the_layout_keeps_the_model_to_its_cpus_and_the_rest_to_the_others() {
+        let allowed = list("0-3");
+        assert_eq!(
+            CpuLayout::split(&allowed, &list("2-3")).unwrap(),
+            CpuLayout { inference: list("2-3"), network: list("0-1") }
+        );
+        let outside = CpuLayout::split(&allowed, &list("3-4")).unwrap_err();
+        assert!(outside.contains("CPU 4 is not one this process may run on (0-3)"), "{outside}");
+        let all = CpuLayout::split(&allowed, &list("0-3")).unwrap_err();
+        assert!(all.contains("takes every CPU"), "{all}");
+        assert_eq!(list("2-3").nth_wrapping(0), list("2"));
+        assert_eq!(list("2-3").nth_wrapping(3), list("3"));
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_pinned_thread_runs_on_its_cpu_and_the_caller_keeps_its_own() {
+        let before = allowed().unwrap();
+        let first = before.nth_wrapping(0);
+        let seen = std::thread::spawn(move || {
+            pin_current_thread(&first).unwrap();
+            // a thread started from the pinned one inherits its mask
+            let child = std::thread::spawn(|| allowed().unwrap()).join().unwrap();
+            (allowed().unwrap(), child)
+        })
+        .join()
+        .unwrap();
+        assert_eq!(seen.0, before.nth_wrapping(0));
+        assert_eq!(seen.1, before.nth_wrapping(0));
+        assert_eq!(allowed().unwrap(), before, "the test thread kept its CPUs");
+    }
+}
