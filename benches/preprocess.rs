@@ -1,7 +1,8 @@
 //! A frame's way into the model: bytes -> RGB (with the limit checks) ->
 //! resize with the aspect kept, normalise, pad. Timed on the bundle's own
-//! fixture frame, on a camera-sized JPEG made from it, and on the fixture
-//! floorplan at the floorplan input size.
+//! fixture frame, on a camera-sized JPEG made from it, on one at the
+//! model's input size, and on the fixture floorplan at the floorplan input
+//! size.
 
 use std::io::Cursor;
 use std::path::Path;
@@ -22,10 +23,14 @@ fn limits() -> ImageLimits {
 /// The fixture frame upscaled to 1280x960 and re-encoded: what a phone or
 /// robot camera sends.
 fn camera_jpeg(frame: &[u8]) -> Vec<u8> {
+    resized_jpeg(frame, 1280, 960)
+}
+
+fn resized_jpeg(frame: &[u8], width: u32, height: u32) -> Vec<u8> {
     let rgb = decode(frame, &limits()).expect("fixture frame decodes").rgb;
-    let big = image::imageops::resize(&rgb, 1280, 960, FilterType::Triangle);
+    let resized = image::imageops::resize(&rgb, width, height, FilterType::Triangle);
     let mut out = Cursor::new(Vec::new());
-    big.write_to(&mut out, ImageFormat::Jpeg).expect("jpeg encodes");
+    resized.write_to(&mut out, ImageFormat::Jpeg).expect("jpeg encodes");
     out.into_inner()
 }
 
@@ -38,6 +43,8 @@ fn bench(c: &mut Criterion) {
     let inputs = [
         ("fixture_frame", frame.clone(), spec.image_size),
         ("camera_1280x960", camera_jpeg(&frame), spec.image_size),
+        // what a client that scales its frames to the model's input sends
+        ("model_size_128x96", resized_jpeg(&frame, 128, 96), spec.image_size),
         ("floorplan_png", plan, spec.floorplan_size),
     ];
     let mut g = c.benchmark_group("preprocess");

@@ -173,6 +173,13 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     let started = std::time::Instant::now();
     let (threads, priority, fold) = (config.intra_op_threads, config.worker_priority(), config.fold_floorplans);
     let cpus = config.inference_cpus.clone();
+    if let Some(cpus) = cpus.as_ref().filter(|c| c.len() < threads) {
+        tracing::warn!(
+            intra_op_threads = threads,
+            inference_cpus = %cpus,
+            "more intra-op threads than inference CPUs: they take turns on the same CPUs and gain nothing"
+        );
+    }
     // Loaded on a thread of its own, lowered (and kept to the model's CPUs)
     // like the inference threads: the intra-op pool's threads start here and
     // inherit both (the blocking pool's threads go on serving floorplan
