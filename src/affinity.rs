@@ -113,7 +113,9 @@ impl FromStr for CpuList {
     }
 }
 
-/// Where the server's threads run: the model's CPUs and the others'.
+/// Where the server's threads run: the model's CPUs and the network's.
+/// They overlap only when both are given (`--network-cpus`); a worker on a
+/// shared CPU stands aside while the server sheds load.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct CpuLayout {
     pub inference: CpuList,
@@ -121,28 +123,57 @@ pub struct CpuLayout {
 }
 
 impl CpuLayout {
-    /// Splits the CPUs this process may use (`allowed`) into the model's and
-    /// the rest; each side needs one at least.
-    pub fn split(allowed: &CpuList, inference: &CpuList) -> Result<CpuLayout, String> {
-        if let Some(cpu) = inference.cpus().iter().find(|&&c| !allowed.contains(c)) {
+    /// The layout of `inference` and `network` within `allowed` (the CPUs
+    /// this process may use): either one alone takes the rest for the
+    /// other; each side needs one CPU at least, and the model one that is
+    /// not the network's.
+    pub fn split(
+        allowed: &CpuList,
+        inference: Option<&CpuList>,
+        network: Option<&CpuList>,
+    ) -> Result<CpuLayout, String> {
+        for (flag, list) in [("--inference-cpus", inference), ("--network-cpus", network)] {
+            if let Some(cpu) = list.and_then(|l| l.cpus().iter().find(|&&c| !allowed.contains(c))) {
+                let list = list.map(ToString::to_string).unwrap_or_default();
+                return Err(format!("{flag} {list}: CPU {cpu} is not one this process may run on ({allowed})"));
+            }
+        }
+        let layout = match (inference, network) {
+            (Some(i), Some(n)) => CpuLayout { inference: i.clone(), network: n.clone() },
+            (Some(i), None) => CpuLayout { inference: i.clone(), network: allowed.without(i) },
+            (None, Some(n)) => CpuLayout { inference: allowed.clone(), network: n.clone() },
+            (None, None) => CpuLayout { inference: allowed.clone(), network: allowed.clone() },
+        };
+        if layout.network.is_empty() {
             return Err(format!(
-                "--inference-cpus {inference}: CPU {cpu} is not one this process may run on ({allowed})"
+                "--inference-cpus {} takes every CPU this process may run on ({allowed}); leave one at least for \
+                 the threads that answer requests",
+                layout.inference
             ));
         }
-        let network = allowed.without(inference);
-        if network.is_empty() {
+        if layout.inference.without(&layout.network).is_empty() && (inference.is_some() || network.is_some()) {
             return Err(format!(
-                "--inference-cpus {inference} takes every CPU this process may run on ({allowed}); leave one at \
-                 least for the threads that answer requests"
+                "the model's CPUs ({}) are all the network's (--network-cpus {}); give the model one of its own",
+                layout.inference, layout.network
             ));
         }
-        Ok(CpuLayout { inference: inference.clone(), network })
+        Ok(layout)
     }
 
     /// [`CpuLayout::split`] of the CPUs this process may run on now.
-    pub fn for_this_process(inference: &CpuList) -> Result<CpuLayout, String> {
-        let allowed = allowed().map_err(|e| format!("--inference-cpus: cannot read this process's CPUs: {e}"))?;
-        CpuLayout::split(&allowed, inference)
+    pub fn for_this_process(inference: Option<&CpuList>, network: Option<&CpuList>) -> Result<CpuLayout, String> {
+        let allowed = allowed().map_err(|e| format!("cannot read this process's CPUs: {e}"))?;
+        CpuLayout::split(&allowed, inference, network)
+    }
+
+    /// The CPU of inference worker `index`, and whether the network threads
+    /// share it: the model's own CPUs first, then the shared ones, in turn.
+    pub fn worker_cpu(&self, index: usize) -> (CpuList, bool) {
+        let own = self.inference.without(&self.network);
+        let order: Vec<usize> =
+            own.cpus().iter().chain(self.inference.cpus().iter().filter(|&&c| !own.contains(c))).copied().collect();
+        let cpu = order[index % order.len()];
+        (CpuList(vec![cpu]), self.network.contains(cpu))
     }
 }
 
@@ -224,16 +255,36 @@ mod tests {
     #[test]
     fn the_layout_keeps_the_model_to_its_cpus_and_the_rest_to_the_others() {
         let allowed = list("0-3");
-        assert_eq!(
-            CpuLayout::split(&allowed, &list("2-3")).unwrap(),
-            CpuLayout { inference: list("2-3"), network: list("0-1") }
-        );
-        let outside = CpuLayout::split(&allowed, &list("3-4")).unwrap_err();
-        assert!(outside.contains("CPU 4 is not one this process may run on (0-3)"), "{outside}");
-        let all = CpuLayout::split(&allowed, &list("0-3")).unwrap_err();
+        let split =
+            |i: Option<&str>, n: Option<&str>| CpuLayout::split(&allowed, i.map(list).as_ref(), n.map(list).as_ref());
+        let layout = split(Some("2-3"), None).unwrap();
+        assert_eq!(layout, CpuLayout { inference: list("2-3"), network: list("0-1") });
+        assert_eq!((layout.worker_cpu(0), layout.worker_cpu(3)), ((list("2"), false), (list("3"), false)));
+        let outside = split(Some("3-4"), None).unwrap_err();
+        assert!(outside.contains("--inference-cpus 3-4: CPU 4 is not one this process may run on (0-3)"), "{outside}");
+        let outside = split(None, Some("7")).unwrap_err();
+        assert!(outside.contains("--network-cpus 7: CPU 7"), "{outside}");
+        let all = split(Some("0-3"), None).unwrap_err();
         assert!(all.contains("takes every CPU"), "{all}");
         assert_eq!(list("2-3").nth_wrapping(0), list("2"));
         assert_eq!(list("2-3").nth_wrapping(3), list("3"));
+    }
+
+    #[test]
+    fn network_cpus_alone_share_their_cpus_with_the_model() {
+        let allowed = list("0-1");
+        let layout = CpuLayout::split(&allowed, None, Some(&list("0"))).unwrap();
+        assert_eq!(layout, CpuLayout { inference: list("0-1"), network: list("0") });
+        assert_eq!(layout.worker_cpu(0), (list("1"), false), "the model's own CPU first");
+        assert_eq!(layout.worker_cpu(1), (list("0"), true), "worker 1 shares CPU 0 with the network");
+        assert_eq!(layout.worker_cpu(2), (list("1"), false));
+        let both = CpuLayout::split(&list("0-3"), Some(&list("1-3")), Some(&list("0-1"))).unwrap();
+        let cpus: Vec<_> = (0..3).map(|i| both.worker_cpu(i)).collect();
+        assert_eq!(cpus, [(list("2"), false), (list("3"), false), (list("1"), true)]);
+        let none_own = CpuLayout::split(&allowed, Some(&list("0")), Some(&list("0-1"))).unwrap_err();
+        assert!(none_own.contains("give the model one of its own"), "{none_own}");
+        let none_own = CpuLayout::split(&allowed, None, Some(&list("0-1"))).unwrap_err();
+        assert!(none_own.contains("give the model one of its own"), "{none_own}");
     }
 
     #[cfg(target_os = "linux")]

@@ -69,6 +69,15 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_INFERENCE_CPUS")]
     pub inference_cpus: Option<crate::affinity::CpuList>,
 
+    /// CPUs for the threads that answer requests (Linux; alone, the model
+    /// keeps every CPU). They may overlap the model's: an inference worker
+    /// on a CPU the network threads share runs frames as the others do,
+    /// and stands aside while the server sheds load (`--shed-ms`), so that
+    /// under a storm of requests it refuses only the workers with a CPU of
+    /// their own take frames. With `0` on 2 cores: MEASURED.
+    #[arg(long, env = "FLOORLOC_NETWORK_CPUS")]
+    pub network_cpus: Option<crate::affinity::CpuList>,
+
     /// Threads of one pool for the model's larger matrix products, shared
     /// by all workers; 1 (the default) runs every stage on its worker's own
     /// thread. A stage uses the pool only while no other stage runs and only
@@ -308,15 +317,21 @@ impl Config {
     }
 
     pub fn workers(&self) -> usize {
-        self.workers.unwrap_or_else(|| self.inference_cpus.as_ref().map_or_else(cores, |c| c.len()))
+        self.workers.unwrap_or_else(|| match self.cpu_layout() {
+            Ok(Some(layout)) => layout.inference.len(),
+            _ => cores(),
+        })
     }
 
-    /// Where the server's threads run, when `--inference-cpus` says.
+    /// Where the server's threads run, when `--inference-cpus` or
+    /// `--network-cpus` say.
     pub fn cpu_layout(&self) -> Result<Option<crate::affinity::CpuLayout>, ConfigError> {
-        self.inference_cpus
-            .as_ref()
-            .map(|cpus| crate::affinity::CpuLayout::for_this_process(cpus).map_err(ConfigError))
-            .transpose()
+        if self.inference_cpus.is_none() && self.network_cpus.is_none() {
+            return Ok(None);
+        }
+        crate::affinity::CpuLayout::for_this_process(self.inference_cpus.as_ref(), self.network_cpus.as_ref())
+            .map(Some)
+            .map_err(ConfigError)
     }
 
     pub fn floorplan_limits(&self) -> ImageLimits {
@@ -411,6 +426,12 @@ mod tests {
             assert_eq!(c.workers(), 1, "one worker per CPU of the model's");
             c.workers = Some(3);
             assert_eq!(c.workers(), 3, "an explicit count wins");
+            c.workers = None;
+            c.inference_cpus = None;
+            c.network_cpus = Some(allowed.nth_wrapping(0));
+            let layout = c.cpu_layout().unwrap().unwrap();
+            assert_eq!((layout.inference.clone(), layout.network), (allowed.clone(), allowed.nth_wrapping(0)));
+            assert_eq!(c.workers(), allowed.len(), "the model keeps every CPU, the network's too");
         }
     }
 }

@@ -172,7 +172,8 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
     let model = config.model.clone();
     let started = std::time::Instant::now();
     let (threads, priority, fold) = (config.intra_op_threads, config.worker_priority(), config.fold_floorplans);
-    let cpus = config.inference_cpus.clone();
+    let layout = config.cpu_layout()?;
+    let cpus = layout.as_ref().map(|l| l.inference.clone());
     if let Some(cpus) = cpus.as_ref().filter(|c| c.len() < threads) {
         tracing::warn!(
             intra_op_threads = threads,
@@ -228,7 +229,7 @@ pub async fn run(config: Config) -> Result<(), ServeError> {
         metrics = %metrics_listener.local_addr()?,
         workers = config.workers(),
         intra_op_threads = config.intra_op_threads,
-        inference_cpus = %config.inference_cpus.as_ref().map_or("unpinned".into(), |c| c.to_string()),
+        cpus = %layout.as_ref().map_or("unpinned".into(), |l| format!("model {}, network {}", l.inference, l.network)),
         floorplans = app.registry.len(),
         "floorloc listening"
     );

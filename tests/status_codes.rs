@@ -388,3 +388,55 @@ async fn with_inference_cpus_the_frames_run_on_those_cpus() {
     assert_eq!(floorloc::affinity::allowed().unwrap(), allowed, "the test's own thread is not pinned");
     server.stop().await;
 }
+
+#[cfg(target_os = "linux")]
+#[tokio::test]
+async fn while_shedding_a_worker_on_a_network_cpu_stands_aside() {
+    let allowed = floorloc::affinity::allowed().unwrap();
+    if allowed.len() < 2 {
+        eprintln!("one CPU here: nothing to share");
+        return;
+    }
+    let network = allowed.nth_wrapping(0);
+    let dir = tempfile::tempdir().unwrap();
+    let (engine, gate) = FakeEngine::new();
+    let mut config = data_config("unused".into(), dir.path());
+    config.network_cpus = Some(network.clone());
+    config.workers = Some(2); // one on a CPU of its own, one on the network's
+    config.queue_capacity = 1;
+    let hold = Duration::from_millis(5000);
+    config.shed_ms = hold.as_millis() as u64;
+    let server = TestServer::start(config, engine.clone()).await;
+    server.serving().await;
+    let mut fp = server.floorplans().await;
+    fp.put_floorplan(put(png(64, 64, [9, 9, 9]), 10.0)).await.unwrap();
+    let frame = || localize(png(16, 16, [5, 5, 5]));
+    // Before any overload both workers take frames: sent together, two
+    // frames are at the gate at once.
+    let closed = gate.close();
+    let mut running = Vec::new();
+    for _ in 0..2 {
+        let mut loc = server.localization().await;
+        running.push(tokio::spawn(async move { loc.localize(frame()).await }));
+    }
+    until("both workers hold a frame", async || gate.inside() == 2).await;
+    // then one queued, and the next finds every place taken: the hold starts
+    let mut loc = server.localization().await;
+    running.push(tokio::spawn(async move { loc.localize(frame()).await }));
+    until("a frame is queued", async || server.metric("floorloc_inference_queue_depth").await == 1.0).await;
+    let mut loc = server.localization().await;
+    assert_eq!(loc.localize(frame()).await.unwrap_err().code(), Code::ResourceExhausted);
+    let ran_full = std::time::Instant::now();
+    drop(closed);
+    for r in running {
+        assert!(r.await.unwrap().is_ok());
+    }
+    // During the hold every frame runs on the worker with a CPU of its own.
+    for i in 0..20 {
+        loc.localize(frame()).await.unwrap();
+        let cpus = engine.frame_cpus.lock().unwrap().clone().unwrap();
+        assert_ne!(cpus, network, "frame {i} ran on the network's CPU while shedding");
+    }
+    assert!(ran_full.elapsed() < hold, "the test itself took longer than the hold");
+    server.stop().await;
+}

@@ -39,8 +39,10 @@ pub struct PoolConfig {
     /// After a request finds every place taken, how long only frames that a
     /// worker can start at once are admitted (zero: never).
     pub shed_hold: Duration,
-    /// Worker `i` is kept to the `i`-th of these CPUs, in turn (None: unpinned).
-    pub cpus: Option<crate::affinity::CpuList>,
+    /// Worker `i` is kept to the `i`-th CPU of the model's, in turn; one on
+    /// a CPU the network threads share stands aside while shedding (None:
+    /// unpinned).
+    pub layout: Option<crate::affinity::CpuLayout>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -157,8 +159,12 @@ pub struct Pool {
     tx: std::sync::Mutex<Option<crossbeam_channel::Sender<Job>>>,
     permits: Arc<Semaphore>,
     capacity: usize,
-    queue_capacity: usize,
-    shed: shed::Shedder,
+    /// Workers with a CPU of their own: while shedding, a frame is taken
+    /// only if fewer are in flight.
+    standing: usize,
+    shed: Arc<shed::Shedder>,
+    /// Set at shutdown, for the workers that stand aside.
+    closing: Arc<std::sync::atomic::AtomicBool>,
     metrics: Arc<Metrics>,
     workers: std::sync::Mutex<Vec<JoinHandle<()>>>,
 }
@@ -169,19 +175,27 @@ impl Pool {
         let capacity = workers + config.queue_capacity;
         let priority = config.worker_priority;
         let (tx, rx) = crossbeam_channel::bounded(capacity);
-        let handles = (0..workers)
-            .map(|i| {
-                let cpu = config.cpus.as_ref().map(|c| c.nth_wrapping(i));
+        let shed = Arc::new(shed::Shedder::new(config.shed_hold, capacity, Instant::now()));
+        let closing = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let cpus: Vec<Option<(crate::affinity::CpuList, bool)>> =
+            (0..workers).map(|i| config.layout.as_ref().map(|l| l.worker_cpu(i))).collect();
+        let standing = cpus.iter().filter(|c| !matches!(c, Some((_, true)))).count();
+        let handles = cpus
+            .into_iter()
+            .enumerate()
+            .map(|(i, cpu)| {
+                let shared = matches!(cpu, Some((_, true)));
                 let ctx = worker::Worker {
                     engine: engine.clone(),
                     rx: rx.clone(),
                     metrics: metrics.clone(),
                     max_batch: config.max_batch.max(1),
+                    stand_aside: shared.then(|| worker::StandAside { shed: shed.clone(), closing: closing.clone() }),
                 };
                 std::thread::Builder::new()
                     .name(format!("floorloc-infer-{i}"))
                     .spawn(move || {
-                        if let Some(cpu) = &cpu {
+                        if let Some((cpu, _)) = &cpu {
                             crate::affinity::pin_or_warn(cpu, "inference thread");
                         }
                         lower_priority(priority);
@@ -195,8 +209,9 @@ impl Pool {
             tx: std::sync::Mutex::new(Some(tx)),
             permits: Arc::new(Semaphore::new(capacity)),
             capacity,
-            queue_capacity: config.queue_capacity,
-            shed: shed::Shedder::new(config.shed_hold, capacity, Instant::now()),
+            standing,
+            shed,
+            closing,
             metrics,
             workers: std::sync::Mutex::new(handles),
         }
@@ -210,8 +225,10 @@ impl Pool {
     pub fn admit(&self) -> Result<Permit, InferError> {
         let now = Instant::now();
         let available = self.permits.available_permits();
-        // every worker busy (available places are only the queue's) while shedding
-        if available <= self.queue_capacity && !self.shed.may_queue(now) && !self.permits.is_closed() {
+        // every worker that takes frames while shedding busy (the places
+        // left are the queue's, and any stand-aside workers') while shedding
+        let in_flight = self.capacity - available.min(self.capacity);
+        if in_flight >= self.standing && !self.shed.may_queue(now) && !self.permits.is_closed() {
             self.shed.refused();
             self.metrics.rejected.with_label_values(&["shedding"]).inc();
             return Err(InferError::Overloaded { in_flight: self.capacity - available });
@@ -265,6 +282,7 @@ impl Pool {
     /// Refuses new work, lets the workers finish what is queued, joins them.
     pub fn shutdown(&self) {
         self.permits.close();
+        self.closing.store(true, std::sync::atomic::Ordering::Relaxed);
         self.tx.lock().unwrap_or_else(|e| e.into_inner()).take();
         let handles = std::mem::take(&mut *self.workers.lock().unwrap_or_else(|e| e.into_inner()));
         for h in handles {

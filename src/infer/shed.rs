@@ -74,6 +74,12 @@ impl Shedder {
         self.taken.fetch_add(1, Ordering::Relaxed);
     }
 
+    /// Whether a hold runs at `now` (nothing renewed: see `may_queue`).
+    pub(crate) fn holding(&self, now: Instant) -> bool {
+        let last = self.last_full.load(Ordering::Relaxed);
+        last != 0 && self.stamp(now).saturating_sub(last) < self.hold.as_millis() as u64
+    }
+
     /// Whether a frame may wait for a worker at `now`.
     pub(crate) fn may_queue(&self, now: Instant) -> bool {
         let last = self.last_full.load(Ordering::Relaxed);

@@ -3,8 +3,9 @@
 //! stages and replies.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use super::{FrameJob, FrameOutput, InferError, Job, StageTimes, Work};
 use crate::engine::postprocess::postprocess;
@@ -16,7 +17,19 @@ pub(super) struct Worker {
     pub rx: crossbeam_channel::Receiver<Job>,
     pub metrics: Arc<Metrics>,
     pub max_batch: usize,
+    /// For a worker on a CPU the network threads share: takes no job while
+    /// the pool sheds load.
+    pub stand_aside: Option<StandAside>,
 }
+
+pub(super) struct StandAside {
+    pub shed: Arc<super::shed::Shedder>,
+    pub closing: Arc<AtomicBool>,
+}
+
+/// How often a worker standing aside looks again; also the longest it can
+/// be waiting for a job when a hold starts, and so take one during it.
+const STAND_ASIDE_POLL: Duration = Duration::from_millis(2);
 
 type FrameReply = tokio::sync::oneshot::Sender<Result<FrameOutput, InferError>>;
 
@@ -26,9 +39,9 @@ impl Worker {
         loop {
             let job = match held.take() {
                 Some(job) => job,
-                None => match self.rx.recv() {
-                    Ok(job) => self.dequeued(job),
-                    Err(_) => return, // the pool is shutting down and the queue is empty
+                None => match self.next_job() {
+                    Some(job) => self.dequeued(job),
+                    None => return, // the pool is shutting down and the queue is empty
                 },
             };
             match job.work {
@@ -62,6 +75,26 @@ impl Worker {
                     }
                     self.frames(batch);
                 }
+            }
+        }
+    }
+
+    /// The next job; None once the pool shuts down (and, for a worker that
+    /// takes frames, once the queue is empty).
+    fn next_job(&self) -> Option<Job> {
+        let Some(aside) = &self.stand_aside else { return self.rx.recv().ok() };
+        loop {
+            if aside.shed.holding(Instant::now()) {
+                if aside.closing.load(Ordering::Relaxed) {
+                    return None; // the workers of their own CPUs empty the queue
+                }
+                std::thread::sleep(STAND_ASIDE_POLL);
+                continue;
+            }
+            match self.rx.recv_timeout(STAND_ASIDE_POLL) {
+                Ok(job) => return Some(job),
+                Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
+                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => return None,
             }
         }
     }

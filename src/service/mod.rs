@@ -123,7 +123,7 @@ impl App {
                 max_batch: config.max_batch,
                 worker_priority: config.worker_priority(),
                 shed_hold: std::time::Duration::from_millis(config.shed_ms),
-                cpus: config.inference_cpus.clone(),
+                layout: config.cpu_layout().map_err(|e| ServiceError::Internal(e.to_string()))?,
             },
             metrics.clone(),
         );
