@@ -11,7 +11,12 @@
 //! (docs/performance.md, twenty-third round): at 10x the sustainable rate
 //! the accepted frames' p99 was 0.74-1.25x the unloaded p99, against
 //! 5.7-5.9x unpinned, for about half the closed-loop throughput (one core
-//! runs the model instead of two).
+//! runs the model instead of two). With `--network-cpus` the two sets may
+//! overlap: a worker on a CPU the network threads share takes frames like
+//! the others, but not while the pool sheds load, so the model keeps both
+//! cores for throughput and, under a refusal storm, the frames it takes
+//! run where nothing preempts them (at 10x overload 1.07-1.28x, at the
+//! unpinned closed-loop rate).
 
 use std::fmt;
 use std::str::FromStr;

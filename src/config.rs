@@ -74,7 +74,11 @@ pub struct Config {
     /// on a CPU the network threads share runs frames as the others do,
     /// and stands aside while the server sheds load (`--shed-ms`), so that
     /// under a storm of requests it refuses only the workers with a CPU of
-    /// their own take frames. With `0` on 2 cores: MEASURED.
+    /// their own take frames. Measured with `0` on 2 cores, the load
+    /// generator on CPU 0 too (docs/performance.md, twenty-third round):
+    /// a closed loop of 4 streams got 338 and 281 frames/s (unpinned in the
+    /// same runs: 277 and 288), and at 10x that rate the accepted frames'
+    /// p99 was 1.28x and 1.07x the unloaded p99 (unpinned 3.45x and 1.87x).
     #[arg(long, env = "FLOORLOC_NETWORK_CPUS")]
     pub network_cpus: Option<crate::affinity::CpuList>,
 
