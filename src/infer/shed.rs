@@ -18,7 +18,7 @@
 //! A short burst, or closed-loop streams that back off when refused, leave
 //! fewer refusals than frames taken, so the queue comes back for them.
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 pub(crate) struct Shedder {
@@ -32,6 +32,8 @@ pub(crate) struct Shedder {
     taken: AtomicU64,
     /// Workers + queue: fewer refusals than this never renew a hold.
     places: u64,
+    /// The last hold lapsed and a request was let queue since.
+    released: AtomicBool,
 }
 
 impl Shedder {
@@ -44,6 +46,7 @@ impl Shedder {
             refused: AtomicU64::new(0),
             taken: AtomicU64::new(0),
             places: places as u64,
+            released: AtomicBool::new(false),
         }
     }
 
@@ -52,6 +55,7 @@ impl Shedder {
     }
 
     fn hold_from(&self, stamp: u64) {
+        self.released.store(false, Ordering::Relaxed);
         self.last_full.fetch_max(stamp, Ordering::Relaxed);
         self.refused.store(0, Ordering::Relaxed);
         self.taken.store(0, Ordering::Relaxed);
@@ -74,10 +78,12 @@ impl Shedder {
         self.taken.fetch_add(1, Ordering::Relaxed);
     }
 
-    /// Whether a hold runs at `now` (nothing renewed: see `may_queue`).
-    pub(crate) fn holding(&self, now: Instant) -> bool {
-        let last = self.last_full.load(Ordering::Relaxed);
-        last != 0 && self.stamp(now).saturating_sub(last) < self.hold.as_millis() as u64
+    /// Whether the workers on the network's CPUs stand aside: from the
+    /// start of a hold until a request is let queue after it lapsed (only
+    /// `may_queue` decides whether a lapsed hold is renewed, and a worker
+    /// that took frames in between would run them beside the refusals).
+    pub(crate) fn holding(&self) -> bool {
+        self.last_full.load(Ordering::Relaxed) != 0 && !self.released.load(Ordering::Relaxed)
     }
 
     /// Whether a frame may wait for a worker at `now`.
@@ -96,6 +102,7 @@ impl Shedder {
             self.hold_from(stamp);
             return false;
         }
+        self.released.store(true, Ordering::Relaxed);
         true
     }
 }
@@ -151,6 +158,26 @@ mod tests {
         s.refused();
         s.refused();
         assert!(s.may_queue(ms(2500)), "2 refused, none taken, 2 places: not a trend");
+    }
+
+    #[test]
+    fn the_workers_on_network_cpus_stand_aside_until_a_lapsed_hold_is_released() {
+        let t0 = Instant::now();
+        let ms = |m: u64| t0 + Duration::from_millis(m);
+        let s = Shedder::new(Duration::from_millis(500), 2, t0);
+        assert!(!s.holding(), "no hold yet");
+        s.ran_full(ms(100));
+        assert!(s.holding());
+        for _ in 0..9 {
+            s.refused();
+        }
+        assert!(s.holding(), "lapsed at 600 but not yet decided: still aside");
+        assert!(!s.may_queue(ms(700)), "renewed");
+        assert!(s.holding());
+        assert!(s.may_queue(ms(1200)), "released: nothing refused since 700");
+        assert!(!s.holding());
+        s.ran_full(ms(1300));
+        assert!(s.holding(), "a new hold");
     }
 
     #[test]

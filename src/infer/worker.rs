@@ -28,7 +28,7 @@ pub(super) struct StandAside {
 }
 
 /// How often a worker standing aside looks again; also the longest it can
-/// be waiting for a job when a hold starts, and so take one during it.
+/// be waiting for a job when a hold starts, and so take one at its start.
 const STAND_ASIDE_POLL: Duration = Duration::from_millis(2);
 
 type FrameReply = tokio::sync::oneshot::Sender<Result<FrameOutput, InferError>>;
@@ -84,7 +84,7 @@ impl Worker {
     fn next_job(&self) -> Option<Job> {
         let Some(aside) = &self.stand_aside else { return self.rx.recv().ok() };
         loop {
-            if aside.shed.holding(Instant::now()) {
+            if aside.shed.holding() {
                 if aside.closing.load(Ordering::Relaxed) {
                     return None; // the workers of their own CPUs empty the queue
                 }
