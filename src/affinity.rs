@@ -171,14 +171,22 @@ impl CpuLayout {
         CpuLayout::split(&allowed, inference, network)
     }
 
-    /// The CPU of inference worker `index`, and whether the network threads
-    /// share it: the model's own CPUs first, then the shared ones, in turn.
+    /// The CPUs of inference worker `index`, and whether the network
+    /// threads share its CPU: the model's own CPUs first, one each, then
+    /// the shared ones, in turn. A worker on a shared CPU may also run on
+    /// the model's own: a frame it holds when a refusal storm starts then
+    /// moves off the CPU the refusals fill (kept to the shared CPU alone,
+    /// one such frame took 2.2 s under SCHED_IDLE).
     pub fn worker_cpu(&self, index: usize) -> (CpuList, bool) {
         let own = self.inference.without(&self.network);
         let order: Vec<usize> =
             own.cpus().iter().chain(self.inference.cpus().iter().filter(|&&c| !own.contains(c))).copied().collect();
         let cpu = order[index % order.len()];
-        (CpuList(vec![cpu]), self.network.contains(cpu))
+        if self.network.contains(cpu) {
+            (CpuList::new(own.cpus().iter().copied().chain([cpu]).collect()), true)
+        } else {
+            (CpuList(vec![cpu]), false)
+        }
     }
 }
 
@@ -281,11 +289,11 @@ mod tests {
         let layout = CpuLayout::split(&allowed, None, Some(&list("0"))).unwrap();
         assert_eq!(layout, CpuLayout { inference: list("0-1"), network: list("0") });
         assert_eq!(layout.worker_cpu(0), (list("1"), false), "the model's own CPU first");
-        assert_eq!(layout.worker_cpu(1), (list("0"), true), "worker 1 shares CPU 0 with the network");
+        assert_eq!(layout.worker_cpu(1), (list("0-1"), true), "worker 1 shares CPU 0 with the network, may move to 1");
         assert_eq!(layout.worker_cpu(2), (list("1"), false));
         let both = CpuLayout::split(&list("0-3"), Some(&list("1-3")), Some(&list("0-1"))).unwrap();
         let cpus: Vec<_> = (0..3).map(|i| both.worker_cpu(i)).collect();
-        assert_eq!(cpus, [(list("2"), false), (list("3"), false), (list("1"), true)]);
+        assert_eq!(cpus, [(list("2"), false), (list("3"), false), (list("1-3"), true)]);
         let none_own = CpuLayout::split(&allowed, Some(&list("0")), Some(&list("0-1"))).unwrap_err();
         assert!(none_own.contains("give the model one of its own"), "{none_own}");
         let none_own = CpuLayout::split(&allowed, None, Some(&list("0-1"))).unwrap_err();

@@ -435,7 +435,7 @@ async fn while_shedding_a_worker_on_a_network_cpu_stands_aside() {
     for i in 0..20 {
         loc.localize(frame()).await.unwrap();
         let cpus = engine.frame_cpus.lock().unwrap().clone().unwrap();
-        assert_ne!(cpus, network, "frame {i} ran on the network's CPU while shedding");
+        assert!(!cpus.contains(network.cpus()[0]), "frame {i} ran on a worker that may use the network's CPU ({cpus})");
     }
     assert!(ran_full.elapsed() < hold, "the test itself took longer than the hold");
     server.stop().await;
