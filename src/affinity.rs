@@ -15,8 +15,8 @@
 //! overlap: a worker on a CPU the network threads share takes frames like
 //! the others, but not while the pool sheds load, so the model keeps both
 //! cores for throughput and, under a refusal storm, the frames it takes
-//! run where nothing preempts them (at 10x overload 1.07-1.28x, at the
-//! unpinned closed-loop rate).
+//! run where nothing preempts them (at 10x overload 1.00-1.28x the
+//! unloaded p99, at the unpinned closed-loop rate).
 
 use std::fmt;
 use std::str::FromStr;

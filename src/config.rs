@@ -76,9 +76,9 @@ pub struct Config {
     /// under a storm of requests it refuses only the workers with a CPU of
     /// their own take frames. Measured with `0` on 2 cores, the load
     /// generator on CPU 0 too (docs/performance.md, twenty-third round):
-    /// a closed loop of 4 streams got 338 and 281 frames/s (unpinned in the
-    /// same runs: 277 and 288), and at 10x that rate the accepted frames'
-    /// p99 was 1.28x and 1.07x the unloaded p99 (unpinned 3.45x and 1.87x).
+    /// a closed loop of 4 streams got 271-338 frames/s (unpinned in the
+    /// same runs: 277-293), and at 10x that rate the accepted frames' p99
+    /// was 1.00-1.28x the unloaded p99 (unpinned 1.87-3.81x).
     #[arg(long, env = "FLOORLOC_NETWORK_CPUS")]
     pub network_cpus: Option<crate::affinity::CpuList>,
 
