@@ -363,14 +363,21 @@ async fn sequence_frames_used_grows_and_is_capped() {
     server.stop().await;
 }
 
+/// The CPUs this test may use, if there are two at least to lay out.
+#[cfg(target_os = "linux")]
+fn cpus_to_lay_out() -> Option<floorloc::affinity::CpuList> {
+    let allowed = floorloc::affinity::allowed().unwrap();
+    if allowed.len() < 2 {
+        eprintln!("one CPU here: nothing to lay out");
+        return None;
+    }
+    Some(allowed)
+}
+
 #[cfg(target_os = "linux")]
 #[tokio::test]
 async fn with_inference_cpus_the_frames_run_on_those_cpus() {
-    let allowed = floorloc::affinity::allowed().unwrap();
-    if allowed.len() < 2 {
-        eprintln!("one CPU here: nothing to split");
-        return;
-    }
+    let Some(allowed) = cpus_to_lay_out() else { return };
     let last = allowed.nth_wrapping(allowed.len() - 1);
     let dir = tempfile::tempdir().unwrap();
     let (engine, _gate) = FakeEngine::new();
@@ -392,11 +399,7 @@ async fn with_inference_cpus_the_frames_run_on_those_cpus() {
 #[cfg(target_os = "linux")]
 #[tokio::test]
 async fn while_shedding_a_worker_on_a_network_cpu_stands_aside() {
-    let allowed = floorloc::affinity::allowed().unwrap();
-    if allowed.len() < 2 {
-        eprintln!("one CPU here: nothing to share");
-        return;
-    }
+    let Some(allowed) = cpus_to_lay_out() else { return };
     let network = allowed.nth_wrapping(0);
     let dir = tempfile::tempdir().unwrap();
     let (engine, gate) = FakeEngine::new();
