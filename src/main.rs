@@ -25,8 +25,8 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    // With --inference-cpus the runtime's threads (workers and blocking
-    // pool) keep to the CPUs the model leaves.
+    // With --inference-cpus or --network-cpus the runtime's threads
+    // (workers and blocking pool) keep to the network's CPUs.
     let mut builder = tokio::runtime::Builder::new_multi_thread();
     if let Command::Serve(config) = &cli.command {
         match config.cpu_layout() {

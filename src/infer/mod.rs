@@ -163,8 +163,6 @@ pub struct Pool {
     /// only if fewer are in flight.
     standing: usize,
     shed: Arc<shed::Shedder>,
-    /// Set at shutdown, for the workers that stand aside.
-    closing: Arc<std::sync::atomic::AtomicBool>,
     metrics: Arc<Metrics>,
     workers: std::sync::Mutex<Vec<JoinHandle<()>>>,
 }
@@ -176,7 +174,7 @@ impl Pool {
         let priority = config.worker_priority;
         let (tx, rx) = crossbeam_channel::bounded(capacity);
         let shed = Arc::new(shed::Shedder::new(config.shed_hold, capacity, Instant::now()));
-        let closing = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let permits = Arc::new(Semaphore::new(capacity));
         let cpus: Vec<Option<(crate::affinity::CpuList, bool)>> =
             (0..workers).map(|i| config.layout.as_ref().map(|l| l.worker_cpu(i))).collect();
         let standing = cpus.iter().filter(|c| !matches!(c, Some((_, true)))).count();
@@ -190,7 +188,7 @@ impl Pool {
                     rx: rx.clone(),
                     metrics: metrics.clone(),
                     max_batch: config.max_batch.max(1),
-                    stand_aside: shared.then(|| worker::StandAside { shed: shed.clone(), closing: closing.clone() }),
+                    stand_aside: shared.then(|| worker::StandAside { shed: shed.clone(), permits: permits.clone() }),
                 };
                 std::thread::Builder::new()
                     .name(format!("floorloc-infer-{i}"))
@@ -207,11 +205,10 @@ impl Pool {
         Pool {
             engine,
             tx: std::sync::Mutex::new(Some(tx)),
-            permits: Arc::new(Semaphore::new(capacity)),
+            permits,
             capacity,
             standing,
             shed,
-            closing,
             metrics,
             workers: std::sync::Mutex::new(handles),
         }
@@ -231,7 +228,7 @@ impl Pool {
         if in_flight >= self.standing && !self.shed.may_queue(now) && !self.permits.is_closed() {
             self.shed.refused();
             self.metrics.rejected.with_label_values(&["shedding"]).inc();
-            return Err(InferError::Overloaded { in_flight: self.capacity - available });
+            return Err(InferError::Overloaded { in_flight });
         }
         match self.permits.clone().try_acquire_owned() {
             Ok(permit) => {
@@ -282,7 +279,6 @@ impl Pool {
     /// Refuses new work, lets the workers finish what is queued, joins them.
     pub fn shutdown(&self) {
         self.permits.close();
-        self.closing.store(true, std::sync::atomic::Ordering::Relaxed);
         self.tx.lock().unwrap_or_else(|e| e.into_inner()).take();
         let handles = std::mem::take(&mut *self.workers.lock().unwrap_or_else(|e| e.into_inner()));
         for h in handles {

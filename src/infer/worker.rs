@@ -3,7 +3,6 @@
 //! stages and replies.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -24,7 +23,8 @@ pub(super) struct Worker {
 
 pub(super) struct StandAside {
     pub shed: Arc<super::shed::Shedder>,
-    pub closing: Arc<AtomicBool>,
+    /// The pool's places: closed at shutdown.
+    pub permits: Arc<tokio::sync::Semaphore>,
 }
 
 /// How often a worker standing aside looks again; also the longest it can
@@ -85,7 +85,7 @@ impl Worker {
         let Some(aside) = &self.stand_aside else { return self.rx.recv().ok() };
         loop {
             if aside.shed.holding() {
-                if aside.closing.load(Ordering::Relaxed) {
+                if aside.permits.is_closed() {
                     return None; // the workers of their own CPUs empty the queue
                 }
                 std::thread::sleep(STAND_ASIDE_POLL);
