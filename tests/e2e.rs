@@ -89,7 +89,7 @@ async fn register_localize_stream_and_restart_warm() {
     for (i, image) in d.frames.iter().enumerate() {
         let req = pb::LocalizeRequest {
             floorplan: fref("demo", "1"),
-            frame: Some(pb::Frame { image: image.clone() }),
+            frame: Some(pb::Frame { image: image.clone(), raw: None }),
             options: Some(pb::LocalizeOptions { top_k: 3, heatmap_size: 32 }),
         };
         let r = loc.localize(req).await.unwrap().into_inner();
@@ -138,6 +138,35 @@ async fn register_localize_stream_and_restart_warm() {
         assert_eq!(r.frames_used, 1);
     }
 
+    // The same frames as raw RGB pixels (decoded here as the server decodes
+    // them): the same answers, with nothing for the server to decode.
+    let raw = |image: &[u8]| {
+        let rgb = image::load_from_memory(image).unwrap().into_rgb8();
+        let (width, height) = rgb.dimensions();
+        let raw = pb::RawImage { width, height, format: pb::PixelFormat::Rgb8.into(), data: rgb.into_raw() };
+        pb::LocalizeStreamRequest {
+            message: Some(pb::localize_stream_request::Message::Frame(pb::Frame { image: Vec::new(), raw: Some(raw) })),
+        }
+    };
+    let mut msgs = vec![config_msg("demo", "1", pb::Mode::Single, 0)];
+    msgs.extend(d.frames.iter().map(|f| raw(f)));
+    let answers: Vec<_> = loc.localize_stream(tokio_stream::iter(msgs)).await.unwrap().into_inner().collect().await;
+    let raw_poses: Vec<(f64, f64, f64)> =
+        answers.into_iter().map(|a| pose(&a.unwrap().result.unwrap())).map(|p| (p.x_px, p.y_px, p.yaw_deg)).collect();
+    let jpeg_poses: Vec<(f64, f64, f64)> = unary.iter().map(|p| (p.x_px, p.y_px, p.yaw_deg)).collect();
+    assert_eq!(raw_poses, jpeg_poses);
+    // a raw frame whose bytes do not match its size ends the stream with
+    // INVALID_ARGUMENT that says what they should be
+    let mut short = raw(&d.frames[0]);
+    if let Some(pb::localize_stream_request::Message::Frame(f)) = &mut short.message {
+        f.raw.as_mut().unwrap().data.pop();
+    }
+    let msgs = vec![config_msg("demo", "1", pb::Mode::Single, 0), short];
+    let mut answers = loc.localize_stream(tokio_stream::iter(msgs)).await.unwrap().into_inner();
+    let status = answers.next().await.unwrap().unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    assert!(status.message().contains("needs width * height * 3"), "{}", status.message());
+
     // Stream, SEQUENCE of 7 and of 3: frames_used grows 1..N, then stays.
     for n in [7u32, 3] {
         let mut msgs = vec![config_msg("demo", "1", pb::Mode::Sequence, n)];
@@ -171,7 +200,7 @@ async fn register_localize_stream_and_restart_warm() {
     assert!(list.floorplans[0].world_transform.is_some());
     let req = pb::LocalizeRequest {
         floorplan: fref("demo", "1"),
-        frame: Some(pb::Frame { image: d.frames[0].clone() }),
+        frame: Some(pb::Frame { image: d.frames[0].clone(), raw: None }),
         options: None,
     };
     let r = loc.localize(req).await.unwrap().into_inner();
@@ -189,7 +218,7 @@ async fn register_localize_stream_and_restart_warm() {
     fp.delete_floorplan(pb::DeleteFloorplanRequest { floorplan: fref("demo", "1") }).await.unwrap();
     let req = pb::LocalizeRequest {
         floorplan: fref("demo", "1"),
-        frame: Some(pb::Frame { image: d.frames[0].clone() }),
+        frame: Some(pb::Frame { image: d.frames[0].clone(), raw: None }),
         options: None,
     };
     assert_eq!(loc.localize(req).await.unwrap_err().code(), tonic::Code::NotFound);
@@ -273,7 +302,7 @@ async fn plan_turns_persist_under_their_own_model_id() {
     let turned = || -> SharedEngine { Arc::new(PlanTurns::new(engine(), 2).unwrap()) };
     let frame0 = || pb::LocalizeRequest {
         floorplan: fref("demo", "1"),
-        frame: Some(pb::Frame { image: d.frames[0].clone() }),
+        frame: Some(pb::Frame { image: d.frames[0].clone(), raw: None }),
         options: None,
     };
     let id = format!("{}+turns2", engine().spec().id);

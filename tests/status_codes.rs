@@ -36,7 +36,7 @@ fn put(image: Vec<u8>, ppm: f64) -> pb::PutFloorplanRequest {
 }
 
 fn localize(image: Vec<u8>) -> pb::LocalizeRequest {
-    pb::LocalizeRequest { floorplan: fref("b", "1"), frame: Some(pb::Frame { image }), options: None }
+    pb::LocalizeRequest { floorplan: fref("b", "1"), frame: Some(pb::Frame { image, raw: None }), options: None }
 }
 
 #[tokio::test]

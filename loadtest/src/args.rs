@@ -6,12 +6,16 @@ use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
 
+use crate::frames::FrameForm;
+
 /// The longest run allowed, whatever is asked.
 pub const MAX_DURATION: Duration = Duration::from_secs(600);
 /// The time bound of a run that names none.
 pub const DEFAULT_DURATION: Duration = Duration::from_secs(60);
 /// The request count of a run that names neither a count nor a duration.
 pub const DEFAULT_REQUESTS: u64 = 200;
+/// Largest --frame-side (the server's default frame limit is 4096 a side).
+pub const MAX_FRAME_SIDE: u32 = 4096;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -82,6 +86,17 @@ pub struct Args {
     #[arg(long)]
     pub frames: Option<PathBuf>,
 
+    /// Send each frame as raw RGB8 pixels (decoded once before the run),
+    /// which the server does not have to decode, instead of its file's bytes.
+    #[arg(long)]
+    pub raw: bool,
+
+    /// Resize each frame once before the run so that its longer side is this
+    /// many pixels (the shipped model's input: 128); without --raw it is
+    /// sent re-encoded (JPEG quality 90, or PNG).
+    #[arg(long)]
+    pub frame_side: Option<u32>,
+
     #[arg(long, default_value = "demo")]
     pub building: String,
 
@@ -137,6 +152,7 @@ pub struct Plan {
     pub connections: usize,
     pub warmup: u64,
     pub frames: Option<PathBuf>,
+    pub frame_form: FrameForm,
     pub building: String,
     pub floor: String,
     pub put_floorplan: Option<(PathBuf, f64)>,
@@ -202,6 +218,11 @@ impl Args {
             (Mode::Unary, None) => 0,
             (Mode::Unary, Some(_)) => return Err("--sequence-length needs --mode stream or sequence".into()),
         };
+        if let Some(side) = self.frame_side {
+            if !(1..=MAX_FRAME_SIDE).contains(&side) {
+                return Err(format!("--frame-side {side}: must be 1..={MAX_FRAME_SIDE}"));
+            }
+        }
         let requests = match (self.requests, self.duration) {
             (None, None) => Some(DEFAULT_REQUESTS),
             (r, _) => r,
@@ -218,6 +239,7 @@ impl Args {
             connections: self.connections,
             warmup: self.warmup,
             frames: self.frames,
+            frame_form: FrameForm { raw: self.raw, side: self.frame_side },
             building: self.building,
             floor: self.floor,
             put_floorplan,

@@ -1,10 +1,9 @@
 //! The gRPC calls the load is made of, each turned into an [`Outcome`].
 
-use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::metadata::MetadataValue;
@@ -84,36 +83,6 @@ pub fn client_timeout(since: Instant) -> Outcome {
     }
 }
 
-/// Frames in name order. The default folders are the bundle's fixtures and
-/// the walk-through's demo frames; files named floorplan* are skipped.
-pub fn load_frames(dir: Option<&Path>) -> anyhow::Result<(PathBuf, Vec<Vec<u8>>)> {
-    let dirs: Vec<PathBuf> = match dir {
-        Some(d) => vec![d.to_path_buf()],
-        None => vec!["models/sloft-tiny/fixtures".into(), "examples/demo/frames".into()],
-    };
-    for d in &dirs {
-        let Ok(entries) = std::fs::read_dir(d) else { continue };
-        let mut paths: Vec<PathBuf> = entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-                let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or("");
-                matches!(ext.as_str(), "jpg" | "jpeg" | "png") && !stem.starts_with("floorplan")
-            })
-            .collect();
-        paths.sort();
-        if paths.is_empty() {
-            continue;
-        }
-        let frames = paths
-            .iter()
-            .map(|p| std::fs::read(p).with_context(|| format!("reading {}", p.display())))
-            .collect::<anyhow::Result<Vec<_>>>()?;
-        return Ok((d.clone(), frames));
-    }
-    bail!("no frames (.jpg/.jpeg/.png) found in {dirs:?}; pass --frames DIR")
-}
-
 /// One connection's clients plus what every request carries.
 #[derive(Clone)]
 pub struct Client {
@@ -178,10 +147,10 @@ impl Client {
 
     /// One Localize; latency counts from `since` (the planned send time in
     /// open loop).
-    pub async fn unary(&mut self, image: Vec<u8>, since: Instant) -> Outcome {
+    pub async fn unary(&mut self, frame: pb::Frame, since: Instant) -> Outcome {
         let req = pb::LocalizeRequest {
             floorplan: Some(self.floorplan.clone()),
-            frame: Some(pb::Frame { image }),
+            frame: Some(frame),
             options: Some(self.options),
         };
         let req = self.request(req, true);
@@ -222,10 +191,8 @@ pub struct Live {
 }
 
 impl Live {
-    pub async fn send(&self, image: Vec<u8>) -> bool {
-        let msg = pb::LocalizeStreamRequest {
-            message: Some(pb::localize_stream_request::Message::Frame(pb::Frame { image })),
-        };
+    pub async fn send(&self, frame: pb::Frame) -> bool {
+        let msg = pb::LocalizeStreamRequest { message: Some(pb::localize_stream_request::Message::Frame(frame)) };
         self.tx.send(msg).await.is_ok()
     }
 
@@ -255,9 +222,9 @@ impl Live {
     }
 
     /// Sends one frame and waits for its answer (closed loop).
-    pub async fn frame(&mut self, image: Vec<u8>, timeout: Duration) -> (Outcome, bool) {
+    pub async fn frame(&mut self, frame: pb::Frame, timeout: Duration) -> (Outcome, bool) {
         let since = Instant::now();
-        if !self.send(image).await {
+        if !self.send(frame).await {
             return Live::outcome(Ok(None), since);
         }
         match tokio::time::timeout(timeout, self.answers.message()).await {
@@ -267,4 +234,4 @@ impl Live {
     }
 }
 
-pub type Frames = Arc<Vec<Vec<u8>>>;
+pub type Frames = Arc<Vec<pb::Frame>>;

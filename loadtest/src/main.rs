@@ -5,6 +5,7 @@
 mod args;
 mod client;
 mod driver;
+mod frames;
 mod proto;
 mod report;
 mod stats;
@@ -43,9 +44,17 @@ async fn main() -> ExitCode {
 
 async fn run(plan: Plan) -> anyhow::Result<()> {
     let target = target::resolve(&plan.target).map_err(anyhow::Error::msg)?;
-    let (dir, frames) = client::load_frames(plan.frames.as_deref())?;
+    let (dir, frames) = frames::load(plan.frames.as_deref(), plan.frame_form)?;
+    let frame_bytes = frames::mean_bytes(&frames);
     if !plan.json {
-        eprintln!("{} frames from {}; target {} ({})", frames.len(), dir.display(), target.shown, target.addr);
+        let form = if plan.frame_form.raw { "raw RGB8" } else { "encoded" };
+        eprintln!(
+            "{} frames from {} ({form}, {frame_bytes:.0} bytes each on average); target {} ({})",
+            frames.len(),
+            dir.display(),
+            target.shown,
+            target.addr
+        );
     }
     let frames = Arc::new(frames);
     let mut clients = Vec::with_capacity(plan.connections);
@@ -73,7 +82,7 @@ async fn run(plan: Plan) -> anyhow::Result<()> {
         eprintln!();
     }
     let rec = shared.rec.lock().unwrap_or_else(|p| p.into_inner());
-    let report = report::Report::new(&plan, frames.len(), &rec, elapsed, put);
+    let report = report::Report::new(&plan, (frames.len(), frame_bytes), &rec, elapsed, put);
     if plan.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -83,7 +92,7 @@ async fn run(plan: Plan) -> anyhow::Result<()> {
 }
 
 /// Requests before the measured phase (plans warm, caches filled), one by one.
-async fn warm_up(plan: &Plan, client: &mut Client, frames: &[Vec<u8>]) {
+async fn warm_up(plan: &Plan, client: &mut Client, frames: &[proto::Frame]) {
     if plan.warmup == 0 {
         return;
     }

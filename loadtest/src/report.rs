@@ -56,6 +56,12 @@ pub struct Report {
     pub offered_rate: Option<f64>,
     pub sequence_length: u32,
     pub frames: usize,
+    /// "encoded" (the files' PNG / JPEG bytes) or "raw_rgb8".
+    pub frame_format: &'static str,
+    /// The longer side the frames were resized to before the run, if asked.
+    pub frame_side: Option<u32>,
+    /// Mean image bytes per frame.
+    pub frame_bytes: f64,
     pub count: u64,
     pub ok: u64,
     pub errors: u64,
@@ -82,7 +88,13 @@ pub struct Report {
 }
 
 impl Report {
-    pub fn new(plan: &Plan, frames: usize, rec: &Recorder, elapsed: Duration, put: Option<StageTimes>) -> Report {
+    pub fn new(
+        plan: &Plan,
+        (frames, frame_bytes): (usize, f64),
+        rec: &Recorder,
+        elapsed: Duration,
+        put: Option<StageTimes>,
+    ) -> Report {
         let (ok, err) = rec.sorted();
         let secs = elapsed.as_secs_f64().max(1e-9);
         Report {
@@ -94,6 +106,9 @@ impl Report {
             offered_rate: plan.rate,
             sequence_length: plan.sequence_length,
             frames,
+            frame_format: if plan.frame_form.raw { "raw_rgb8" } else { "encoded" },
+            frame_side: plan.frame_form.side,
+            frame_bytes,
             count: rec.done(),
             ok: ok.len() as u64,
             errors: rec.errors(),
@@ -131,6 +146,8 @@ impl Report {
             Mode::Sequence => format!("sequence (LocalizeStream SEQUENCE, length {})", self.sequence_length),
         };
         writeln!(s, "  Mode:\t\t{mode}, {} loop", self.loop_kind)?;
+        let side = self.frame_side.map(|n| format!(", longer side {n}")).unwrap_or_default();
+        writeln!(s, "  Frames:\t{} {}{side}, {:.0} bytes each", self.frames, self.frame_format, self.frame_bytes)?;
         match self.offered_rate {
             Some(r) => writeln!(s, "  Offered:\t{r:.1} req/s over {} streams/workers", self.concurrency)?,
             None => writeln!(s, "  Concurrency:\t{}", self.concurrency)?,

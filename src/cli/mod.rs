@@ -253,7 +253,7 @@ async fn localize(
     for f in &frames {
         let image = std::fs::read(f).with_context(|| format!("{}", f.display()))?;
         messages.push(pb::LocalizeStreamRequest {
-            message: Some(pb::localize_stream_request::Message::Frame(pb::Frame { image })),
+            message: Some(pb::localize_stream_request::Message::Frame(pb::Frame { image, raw: None })),
         });
     }
     let mut answers = c.localization.localize_stream(tokio_stream::iter(messages)).await?.into_inner();

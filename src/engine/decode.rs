@@ -1,5 +1,6 @@
 //! Image bytes -> 8-bit RGB, with limits checked before the full decode so
-//! a small file that claims huge dimensions costs nothing.
+//! a small file that claims huge dimensions costs nothing. A frame may also
+//! come as raw RGB pixels, which are checked and taken as they are.
 
 use std::io::Cursor;
 
@@ -41,6 +42,58 @@ pub enum DecodeError {
     TooLarge { width: u32, height: u32, max_side: u32, max_pixels: u64 },
     #[error("the {format} image cannot be decoded: {reason}")]
     Corrupt { format: &'static str, reason: String },
+    #[error(
+        "the raw {width}x{height} {format} image is {got} bytes; it needs width * height * {per_pixel} = {expected}"
+    )]
+    RawLength { width: u32, height: u32, format: &'static str, per_pixel: usize, got: usize, expected: usize },
+}
+
+/// A camera frame as the client sent it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FrameImage {
+    /// PNG or JPEG bytes.
+    Encoded(Vec<u8>),
+    /// Packed 8-bit RGB, row-major from the top-left.
+    Rgb8 { width: u32, height: u32, data: Vec<u8> },
+}
+
+impl Default for FrameImage {
+    fn default() -> Self {
+        FrameImage::Encoded(Vec::new())
+    }
+}
+
+impl FrameImage {
+    /// The frame's pixels: decoded, or raw ones checked against the same
+    /// limits and taken without a copy.
+    pub fn into_rgb(self, limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
+        match self {
+            FrameImage::Encoded(bytes) => decode(&bytes, limits).map(|d| d.rgb),
+            FrameImage::Rgb8 { width, height, data } => {
+                check_dimensions(width, height, limits)?;
+                let expected = width as usize * height as usize * 3;
+                if data.len() != expected {
+                    return Err(DecodeError::RawLength {
+                        width,
+                        height,
+                        format: "RGB8",
+                        per_pixel: 3,
+                        got: data.len(),
+                        expected,
+                    });
+                }
+                Ok(RgbImage::from_raw(width, height, data).expect("the length was checked"))
+            }
+        }
+    }
+}
+
+fn check_dimensions(width: u32, height: u32, limits: &ImageLimits) -> Result<(), DecodeError> {
+    let pixels = u64::from(width) * u64::from(height);
+    if width == 0 || height == 0 || width > limits.max_side || height > limits.max_side || pixels > limits.max_pixels {
+        return Err(DecodeError::TooLarge { width, height, max_side: limits.max_side, max_pixels: limits.max_pixels });
+    }
+    Ok(())
 }
 
 pub struct Decoded {
@@ -63,10 +116,8 @@ pub fn decode(bytes: &[u8], limits: &ImageLimits) -> Result<Decoded, DecodeError
     let corrupt = |e: image::ImageError| DecodeError::Corrupt { format: format.as_str(), reason: e.to_string() };
     let reader = || ImageReader::with_format(Cursor::new(bytes), image_format);
     let (width, height) = reader().into_dimensions().map_err(corrupt)?;
+    check_dimensions(width, height, limits)?;
     let pixels = u64::from(width) * u64::from(height);
-    if width == 0 || height == 0 || width > limits.max_side || height > limits.max_side || pixels > limits.max_pixels {
-        return Err(DecodeError::TooLarge { width, height, max_side: limits.max_side, max_pixels: limits.max_pixels });
-    }
     let mut reader = reader();
     let mut decoder_limits = image::Limits::default();
     decoder_limits.max_image_width = Some(limits.max_side);
@@ -149,6 +200,35 @@ mod tests {
         let mut truncated = ok.clone();
         truncated.truncate(ok.len() / 2);
         assert!(matches!(decode(&truncated, &LIMITS), Err(DecodeError::Corrupt { format: "png", .. })));
+    }
+
+    #[test]
+    fn raw_rgb_is_taken_as_it_is_once_its_size_checks() {
+        let data: Vec<u8> = (0..4 * 3 * 3).map(|v| v as u8).collect();
+        let rgb = FrameImage::Rgb8 { width: 4, height: 3, data: data.clone() }.into_rgb(&LIMITS).unwrap();
+        assert_eq!((rgb.dimensions(), rgb.as_raw()), ((4, 3), &data));
+        assert_eq!(rgb.get_pixel(1, 0).0, [3, 4, 5]);
+        let short = FrameImage::Rgb8 { width: 4, height: 3, data: data[1..].to_vec() };
+        assert_eq!(
+            short.into_rgb(&LIMITS).err(),
+            Some(DecodeError::RawLength { width: 4, height: 3, format: "RGB8", per_pixel: 3, got: 35, expected: 36 })
+        );
+        let empty = FrameImage::Rgb8 { width: 0, height: 3, data: Vec::new() };
+        assert!(matches!(empty.into_rgb(&LIMITS), Err(DecodeError::TooLarge { width: 0, .. })));
+        // the limits come before the length: a huge claim is refused as such
+        let huge = FrameImage::Rgb8 { width: 65, height: 2, data: vec![0; 65 * 2 * 3] };
+        assert!(matches!(huge.into_rgb(&LIMITS), Err(DecodeError::TooLarge { width: 65, .. })));
+        let many = FrameImage::Rgb8 { width: 64, height: 64, data: vec![0; 64 * 64 * 3] };
+        assert!(matches!(many.into_rgb(&LIMITS), Err(DecodeError::TooLarge { .. })));
+    }
+
+    #[test]
+    fn an_encoded_frame_decodes_like_decode() {
+        let img = DynamicImage::ImageRgb8(RgbImage::from_pixel(5, 3, image::Rgb([1, 2, 3])));
+        let bytes = png(&img);
+        let rgb = FrameImage::Encoded(bytes.clone()).into_rgb(&LIMITS).unwrap();
+        assert_eq!(rgb, decode(&bytes, &LIMITS).unwrap().rgb);
+        assert_eq!(FrameImage::default().into_rgb(&LIMITS).err(), Some(DecodeError::Empty));
     }
 
     #[test]

@@ -78,6 +78,11 @@ pub fn resize_normalise_into(
 ) {
     assert_eq!(src.len(), 3 * width * height, "source is not RGB of its size");
     assert!(out_w <= side && out_h <= side && dst.len() == 3 * side * side);
+    if (out_w, out_h) == (width, height) {
+        // a frame sent at the model's size: the windows are the identity
+        normalise_into(src, width, height, side, mul, add, dst);
+        return;
+    }
     let rows = Taps::new(height, out_h);
     let cols = Taps::new(width, out_w);
     let stride = 3 * width;
@@ -98,6 +103,22 @@ pub fn resize_normalise_into(
         }
         // horizontal: each output pixel from its window of that row
         horizontal(&acc, &cols, &mut dst[y * side..], plane, mul, add);
+    }
+}
+
+/// What `resize_normalise_into` computes when nothing is resized (each
+/// window is one pixel of weight 1 and one of weight 0, so the sum is the
+/// pixel and its rounding does nothing): `dst[c][y][x] = v * mul[c] +
+/// add[c]`, a multiply and an add, without the passes.
+fn normalise_into(src: &[u8], width: usize, height: usize, side: usize, mul: [f32; 3], add: [f32; 3], dst: &mut [f32]) {
+    let plane = side * side;
+    for (y, row) in src.chunks_exact(3 * width).take(height).enumerate() {
+        for c in 0..3 {
+            let out = &mut dst[c * plane + y * side..c * plane + y * side + width];
+            for (o, px) in out.iter_mut().zip(row.chunks_exact(3)) {
+                *o = f32::from(px[c]) * mul[c] + add[c];
+            }
+        }
     }
 }
 
@@ -278,6 +299,32 @@ mod tests {
         }
         let nan = [f32::NAN; 4];
         assert_eq!(pixel_pair([(&nan, &[1.0]), (&nan, &[1.0])], [1.0; 4], [0.0; 4])[1][..3], [0.0; 3]);
+    }
+
+    #[test]
+    fn at_the_same_size_the_copy_gives_the_passes_floats() {
+        let (w, h, side) = (13usize, 9usize, 16usize);
+        let src: Vec<u8> = (0..3 * w * h).map(|i| (i * 37 % 256) as u8).collect();
+        let (mul, add) = ([1.0 / 58.395, 1.0 / 57.12, 1.0 / 57.375], [-2.1179, -2.0357, -1.8044]);
+        // the general path's two passes, run by hand at the identity
+        let mut passes = vec![-9.0f32; 3 * side * side];
+        let rows = Taps::new(h, h);
+        let cols = Taps::new(w, w);
+        let mut acc = vec![0.0f32; 3 * w + 1];
+        for y in 0..h {
+            acc.fill(0.0);
+            let (s, wt) = rows.window(y);
+            for (t, &k) in wt.iter().enumerate() {
+                accumulator()(&mut acc[..3 * w], &src[(s + t) * 3 * w..(s + t + 1) * 3 * w], k);
+            }
+            let m4 = [mul[0], mul[1], mul[2], 0.0];
+            let a4 = [add[0], add[1], add[2], 0.0];
+            horizontal(&acc, &cols, &mut passes[y * side..], side * side, m4, a4);
+        }
+        let mut copy = vec![-9.0f32; 3 * side * side];
+        resize_normalise_into(&src, w, h, w, h, side, mul, add, &mut copy);
+        assert_eq!(copy, passes);
+        assert_eq!(copy[w], -9.0, "padding is left alone");
     }
 
     #[test]

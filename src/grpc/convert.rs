@@ -3,6 +3,7 @@
 
 use std::time::Duration;
 
+use crate::engine::decode::FrameImage;
 use crate::engine::postprocess::Options;
 use crate::floorplans::Record;
 use crate::proto as pb;
@@ -15,6 +16,26 @@ fn floorplan_ref(r: Option<pb::FloorplanRef>) -> Result<(String, String), Servic
     let pb::FloorplanRef { building_id, floor_id } =
         r.ok_or_else(|| ServiceError::invalid("floorplan", "is required (building_id and floor_id)"))?;
     Ok((building_id, floor_id))
+}
+
+/// A frame's image, encoded or raw: exactly one of the two.
+pub fn frame_image(frame: pb::Frame) -> Result<FrameImage, ServiceError> {
+    let pb::Frame { image, raw } = frame;
+    let Some(pb::RawImage { width, height, format, data }) = raw else { return Ok(FrameImage::Encoded(image)) };
+    if !image.is_empty() {
+        return Err(ServiceError::invalid("frame", "has both image and raw: set one"));
+    }
+    match pb::PixelFormat::try_from(format) {
+        Ok(pb::PixelFormat::Rgb8) => Ok(FrameImage::Rgb8 { width, height, data }),
+        Ok(pb::PixelFormat::Unspecified) => Err(ServiceError::invalid(
+            "frame.raw.format",
+            "is not set: say which format the pixels are (PIXEL_FORMAT_RGB8)",
+        )),
+        Err(_) => Err(ServiceError::invalid(
+            "frame.raw.format",
+            format!("{format} is not a known PixelFormat (PIXEL_FORMAT_RGB8 is)"),
+        )),
+    }
 }
 
 fn options(o: Option<pb::LocalizeOptions>) -> Options {
@@ -44,7 +65,7 @@ impl TryFrom<pb::LocalizeRequest> for LocalizeCommand {
     fn try_from(req: pb::LocalizeRequest) -> Result<Self, ServiceError> {
         let pb::LocalizeRequest { floorplan, frame, options: opts } = req;
         let (building, floor) = floorplan_ref(floorplan)?;
-        let pb::Frame { image } = frame.ok_or_else(|| ServiceError::invalid("frame", "is required"))?;
+        let image = frame_image(frame.ok_or_else(|| ServiceError::invalid("frame", "is required"))?)?;
         Ok(LocalizeCommand { building, floor, image, options: options(opts) })
     }
 }
@@ -163,5 +184,43 @@ impl From<Localization> for pb::LocalizeResponse {
             model,
             timings: Some(timings(&t)),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn raw(format: i32, data: Vec<u8>) -> Option<pb::RawImage> {
+        Some(pb::RawImage { width: 2, height: 1, format, data })
+    }
+
+    fn refusal(frame: pb::Frame) -> (&'static str, String) {
+        match frame_image(frame) {
+            Err(ServiceError::InvalidArgument { field, reason }) => (field, reason),
+            other => panic!("expected INVALID_ARGUMENT, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_frame_is_encoded_or_raw_rgb_and_says_so() {
+        let jpeg = pb::Frame { image: vec![0xff, 0xd8], raw: None };
+        assert_eq!(frame_image(jpeg).unwrap(), FrameImage::Encoded(vec![0xff, 0xd8]));
+        let rgb = pb::Frame { image: Vec::new(), raw: raw(pb::PixelFormat::Rgb8 as i32, vec![1; 6]) };
+        assert_eq!(frame_image(rgb).unwrap(), FrameImage::Rgb8 { width: 2, height: 1, data: vec![1; 6] });
+        // an empty frame is left to the decoder, which names it empty
+        assert_eq!(frame_image(pb::Frame::default()).unwrap(), FrameImage::Encoded(Vec::new()));
+    }
+
+    #[test]
+    fn a_frame_with_both_or_an_unknown_format_is_refused_by_field() {
+        let both = pb::Frame { image: vec![1], raw: raw(pb::PixelFormat::Rgb8 as i32, vec![1; 6]) };
+        assert_eq!(refusal(both).0, "frame");
+        let (field, reason) = refusal(pb::Frame { image: Vec::new(), raw: raw(0, vec![1; 6]) });
+        assert_eq!(field, "frame.raw.format");
+        assert!(reason.contains("PIXEL_FORMAT_RGB8"), "{reason}");
+        let (field, reason) = refusal(pb::Frame { image: Vec::new(), raw: raw(99, vec![1; 6]) });
+        assert_eq!(field, "frame.raw.format");
+        assert!(reason.starts_with("99 is not a known PixelFormat"), "{reason}");
     }
 }

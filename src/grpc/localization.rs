@@ -9,6 +9,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Request, Response, Status, Streaming};
 use tracing::{Instrument, Span};
 
+use super::convert::frame_image;
 use super::{authorize, Failing};
 use crate::auth::Principal;
 use crate::proto as pb;
@@ -126,7 +127,7 @@ async fn run_stream(
         };
         let Some(next) = next else { return Ok(()) };
         let image = match next.message {
-            Some(Message::Frame(pb::Frame { image })) => image,
+            Some(Message::Frame(frame)) => frame_image(frame)?,
             Some(Message::Config(_)) => {
                 return Err(ServiceError::FailedPrecondition(
                     "the stream is already configured: open a new stream to change it".into(),

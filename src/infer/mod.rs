@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{oneshot, OwnedSemaphorePermit, Semaphore};
 
-use crate::engine::decode::{decode, DecodeError, ImageLimits};
+use crate::engine::decode::{DecodeError, FrameImage, ImageLimits};
 use crate::engine::manifest::Normalize;
 use crate::engine::postprocess::{Estimate, Options, PostParams};
 use crate::engine::preprocess::{preprocess, Geometry};
@@ -101,17 +101,17 @@ pub struct PostInput {
 pub enum FrameInput {
     /// Already a model input (the warm-up's blank frame).
     Ready(Preprocessed),
-    /// The client's encoded image, decoded and preprocessed by the worker.
-    Encoded { bytes: Vec<u8>, limits: ImageLimits, size: usize, normalize: Normalize },
+    /// The client's image (encoded or raw), decoded and preprocessed by the worker.
+    Encoded { image: FrameImage, limits: ImageLimits, size: usize, normalize: Normalize },
 }
 
 impl FrameInput {
     /// Decodes, resizes, pads and normalises an encoded frame in place; a
     /// ready one is left as it is.
     pub fn prepare(&mut self) -> Result<(), DecodeError> {
-        if let FrameInput::Encoded { bytes, limits, size, normalize } = self {
-            let decoded = decode(bytes, limits)?;
-            *self = FrameInput::Ready(preprocess(&decoded.rgb, *size, normalize));
+        if let FrameInput::Encoded { image, limits, size, normalize } = self {
+            let rgb = std::mem::take(image).into_rgb(limits)?;
+            *self = FrameInput::Ready(preprocess(&rgb, *size, normalize));
         }
         Ok(())
     }
@@ -343,12 +343,16 @@ pub(crate) fn lower_priority(priority: WorkerPriority) {
 #[cfg(test)]
 mod frame_input_tests {
     use super::FrameInput;
-    use crate::engine::decode::{DecodeError, ImageLimits};
+    use crate::engine::decode::{DecodeError, FrameImage, ImageLimits};
     use crate::engine::manifest::Normalize;
 
     fn encoded(bytes: Vec<u8>) -> FrameInput {
+        input(FrameImage::Encoded(bytes))
+    }
+
+    fn input(image: FrameImage) -> FrameInput {
         FrameInput::Encoded {
-            bytes,
+            image,
             limits: ImageLimits { max_bytes: 1 << 20, max_side: 256, max_pixels: 256 * 256 },
             size: 16,
             normalize: Normalize { scale: 255.0, mean: [0.5; 3], std: [0.25; 3], pad_value: 0.0 },
@@ -372,6 +376,21 @@ mod frame_input_tests {
         let mut junk = encoded(b"junk".to_vec());
         assert_eq!(junk.prepare(), Err(DecodeError::UnsupportedFormat));
         assert!(junk.ready().is_none());
+    }
+
+    #[test]
+    fn a_raw_frame_prepares_to_what_its_png_prepares_to() {
+        let rgb = image::RgbImage::from_fn(40, 30, |x, y| image::Rgb([(x * 6) as u8, (y * 8) as u8, 77]));
+        let mut png = Vec::new();
+        image::DynamicImage::ImageRgb8(rgb.clone())
+            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        let (mut a, mut b) = (encoded(png), input(FrameImage::Rgb8 { width: 40, height: 30, data: rgb.into_raw() }));
+        a.prepare().unwrap();
+        b.prepare().unwrap();
+        assert_eq!(a.ready().unwrap(), b.ready().unwrap());
+        let mut short = input(FrameImage::Rgb8 { width: 40, height: 30, data: vec![0; 10] });
+        assert!(matches!(short.prepare(), Err(DecodeError::RawLength { got: 10, .. })));
     }
 }
 

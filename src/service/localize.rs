@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use super::{App, ServiceError, SessionSlot};
 use crate::auth::Principal;
+use crate::engine::decode::FrameImage;
 use crate::engine::postprocess::{Estimate, Options};
 use crate::engine::Tokens;
 use crate::floorplans::Record;
@@ -20,7 +21,7 @@ pub const MAX_HEATMAP_SIZE: usize = 512;
 pub struct LocalizeCommand {
     pub building: String,
     pub floor: String,
-    pub image: Vec<u8>,
+    pub image: FrameImage,
     pub options: Options,
 }
 
@@ -108,7 +109,7 @@ impl App {
         permit: &crate::infer::Permit,
         record: &Record,
         floorplan: Arc<Tokens>,
-        image: Vec<u8>,
+        image: FrameImage,
         history: Vec<Arc<Tokens>>,
         aggregate: bool,
         options: Options,
@@ -116,7 +117,7 @@ impl App {
         let frames_used = history.len() + 1;
         let plan = crate::engine::preprocess::Geometry::new(record.width, record.height, self.spec.floorplan_size);
         let frame = FrameInput::Encoded {
-            bytes: image,
+            image,
             limits: self.limits.frame,
             size: self.spec.image_size,
             normalize: self.spec.normalize.clone(),
@@ -206,7 +207,7 @@ impl App {
 }
 
 impl Session {
-    pub async fn frame(&mut self, image: Vec<u8>) -> Result<Localization, ServiceError> {
+    pub async fn frame(&mut self, image: FrameImage) -> Result<Localization, ServiceError> {
         let started = Instant::now();
         let permit = self.app.pool.admit()?;
         let aggregate = self.mode == StreamMode::Sequence;

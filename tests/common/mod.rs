@@ -138,7 +138,9 @@ pub fn config_msg(building: &str, floor: &str, mode: pb::Mode, n: u32) -> pb::Lo
 }
 
 pub fn frame_msg(image: Vec<u8>) -> pb::LocalizeStreamRequest {
-    pb::LocalizeStreamRequest { message: Some(pb::localize_stream_request::Message::Frame(pb::Frame { image })) }
+    pb::LocalizeStreamRequest {
+        message: Some(pb::localize_stream_request::Message::Frame(pb::Frame { image, raw: None })),
+    }
 }
 
 /// One unary gRPC call over a bare HTTP/2 connection, for what the tonic
