@@ -64,6 +64,26 @@ fn bench(c: &mut Criterion) {
             });
         }
     }
+    // The bundle's own answers: the fixture frames' heatmaps on the demo
+    // plan (one of the seven per iteration, in turn).
+    let bytes = std::fs::read(dir.join("fixtures/heatmap.f32")).expect("fixture heatmaps");
+    let cells = spec.heatmap_size.pow(2);
+    let real: Vec<FusionOutput> = bytes
+        .chunks_exact(4 * cells)
+        .map(|h| head(h.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()))
+        .collect();
+    let geometry = Geometry::new(474, 512, spec.floorplan_size);
+    for (name, options) in
+        [("pose_only", Options { top_k: 0, heatmap_size: 0 }), ("top_5", Options { top_k: 5, heatmap_size: 0 })]
+    {
+        g.bench_with_input(BenchmarkId::new("fixture_heatmaps", name), &options, |b, o| {
+            let mut i = 0;
+            b.iter(|| {
+                i = (i + 1) % real.len();
+                postprocess(&real[i], &spec, &geometry, 48.48, &params, o)
+            })
+        });
+    }
     g.finish();
 }
 

@@ -369,14 +369,32 @@ fn greedy_peaks(probs: &[f32], grid: &Grid, radius: f64, count: usize, floor: f3
             // the columns c with (r - pr)^2 + (c - pc)^2 <= radius^2
             let Some(half) = half_chord(r2 - (r.abs_diff(pr) as f64).powi(2)) else { continue };
             let span = r * n + pc.saturating_sub(half)..=r * n + (pc + half).min(cols - 1);
-            for (taken, &p) in claimed[span.clone()].iter_mut().zip(&probs[span]) {
-                mass += if *taken { 0.0 } else { f64::from(p) };
-                *taken = true;
-            }
+            mass += claim(&mut claimed[span.clone()], &probs[span]);
         }
         peaks.push((peak, mass));
     }
     peaks
+}
+
+/// Marks a span of cells claimed and returns the mass of those that were
+/// not yet, in four lanes (independent chains of additions; a single sum
+/// waits for each addition before the next).
+#[inline(always)]
+fn claim(claimed: &mut [bool], probs: &[f32]) -> f64 {
+    let mut lanes = [0.0f64; 4];
+    let mut taken = claimed.chunks_exact_mut(4);
+    let mut ps = probs.chunks_exact(4);
+    for (t, p) in (&mut taken).zip(&mut ps) {
+        for k in 0..4 {
+            lanes[k] += if t[k] { 0.0 } else { f64::from(p[k]) };
+            t[k] = true;
+        }
+    }
+    for (t, &p) in taken.into_remainder().iter_mut().zip(ps.remainder()) {
+        lanes[0] += if *t { 0.0 } else { f64::from(p) };
+        *t = true;
+    }
+    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3])
 }
 
 /// The largest whole h with h^2 <= `rest`, none for `rest` < 0.
