@@ -266,44 +266,58 @@ fn exp_neg(x: f32) -> f32 {
 #[inline(always)]
 fn local_maxima(probs: &[f32], grid: &Grid, floor: f32) -> Vec<usize> {
     let (rows, cols, n) = (grid.valid_rows, grid.valid_cols, grid.size);
-    let along = |r: usize, out: &mut [f32]| {
-        let row = &probs[r * n..r * n + cols];
-        if cols == 1 {
-            out[0] = row[0];
-            return;
-        }
-        out[0] = max2(row[0], row[1]);
-        out[cols - 1] = max2(row[cols - 2], row[cols - 1]);
-        let inner = out[1..cols - 1].iter_mut().zip(row.iter().zip(&row[1..]).zip(&row[2..]));
-        for (o, ((&a, &b), &c)) in inner {
-            *o = max2(max2(a, b), c);
-        }
-    };
+    let row = |r: usize| &probs[r * n..r * n + cols];
     // rolling window of the row maxima of rows r-1, r, r+1
     let mut win = [vec![0.0f32; cols], vec![0.0f32; cols], vec![0.0f32; cols]];
     let mut hit = vec![0u8; cols];
     // row -1 does not exist: repeating row 0 leaves the maximum unchanged
-    along(0, &mut win[1]);
+    row_max3(row(0), &mut win[1]);
     let (above, rest) = win.split_at_mut(1);
     above[0].copy_from_slice(&rest[0]);
     let mut maxima = Vec::new();
     for r in 0..rows {
         if r + 1 < rows {
-            along(r + 1, &mut win[2]);
+            row_max3(row(r + 1), &mut win[2]);
         } else {
             // likewise for the row below the last
             let (done, below) = win.split_at_mut(2);
             below[0].copy_from_slice(&done[1]);
         }
-        let row = &probs[r * n..r * n + cols];
         let around = win[0].iter().zip(&win[1]).zip(&win[2]);
-        for ((h, &p), ((&a, &b), &c)) in hit.iter_mut().zip(row).zip(around) {
+        for ((h, &p), ((&a, &b), &c)) in hit.iter_mut().zip(row(r)).zip(around) {
             *h = u8::from((p >= floor) & (p >= max2(max2(a, b), c)));
         }
-        maxima.extend(hit.iter().enumerate().filter(|(_, &h)| h != 0).map(|(c, _)| r * n + c));
+        // hits are rare: eight cells at a time are one word to test
+        let eights = hit.chunks_exact(8);
+        let tail = eights.len() * 8;
+        for (k, eight) in eights.enumerate() {
+            if u64::from_ne_bytes(eight.try_into().expect("eight bytes")) != 0 {
+                let base = r * n + 8 * k;
+                maxima.extend(eight.iter().enumerate().filter(|(_, &h)| h != 0).map(|(c, _)| base + c));
+            }
+        }
+        maxima.extend((tail..cols).filter(|&c| hit[c] != 0).map(|c| r * n + c));
         win.rotate_left(1);
     }
     maxima
+}
+
+/// `out[c]` = the largest of `row[c - 1..=c + 1]` (within the row). A
+/// function, inlined, rather than a closure: a closure that is not inlined
+/// is compiled without the caller's AVX2.
+#[inline(always)]
+fn row_max3(row: &[f32], out: &mut [f32]) {
+    let cols = row.len();
+    if cols == 1 {
+        out[0] = row[0];
+        return;
+    }
+    out[0] = max2(row[0], row[1]);
+    out[cols - 1] = max2(row[cols - 2], row[cols - 1]);
+    let inner = out[1..cols - 1].iter_mut().zip(row.iter().zip(&row[1..]).zip(&row[2..]));
+    for (o, ((&a, &b), &c)) in inner {
+        *o = max2(max2(a, b), c);
+    }
 }
 
 #[inline(always)]
@@ -432,9 +446,14 @@ fn radius_cells(probs: &[f32], grid: &Grid, peak: usize, fraction: f64) -> f64 {
     for r in 0..grid.valid_rows {
         let dr2 = (r as f32 - pr).powi(2);
         for (b, &d2) in bin.iter_mut().zip(&dc2) {
-            // truncation; the distances are >= 0 (through i32: a float to
-            // u32 conversion has no vector instruction before AVX-512)
-            *b = ((dr2 + d2).sqrt() * BINS_PER_CELL) as i32 as u32;
+            // truncation of a distance >= 0. Rust's checked `as i32` stays
+            // scalar (a compare and a branch for NaN a cell); the plain
+            // truncation is one vector instruction for eight cells (there is
+            // none for u32 before AVX-512)
+            let d = (dr2 + d2).sqrt() * BINS_PER_CELL;
+            // SAFETY: squares of grid offsets below 2^12 are exact, so `d` is
+            // finite, >= 0 and far inside i32's range.
+            *b = unsafe { d.to_int_unchecked::<i32>() } as u32;
         }
         let row = &probs[r * grid.size..r * grid.size + cols];
         let (quads, tail) = (row.chunks_exact(4), row.len() / 4 * 4);
