@@ -13,6 +13,9 @@
 # near as loopback comes to a client on another machine, e.g. LOADGEN_CPUS=0
 # FLOORLOC_INFERENCE_CPUS=1 on 2 cores (the server's network threads share
 # CPU 0 with the load generator, the model has CPU 1).
+# LOADTEST_ARGS goes to every load-test run, e.g. "--raw --frame-side 128"
+# (frames as raw RGB pixels at the model's size, what a client that holds
+# camera buffers sends).
 # Results: one JSON per case in $OUT_DIR.
 #   scripts/measure-service.sh [OUT_DIR] [BUNDLE]
 set -euo pipefail
@@ -30,7 +33,8 @@ server=$!
 trap 'kill $server 2>/dev/null; wait $server 2>/dev/null; rm -rf "$data"' EXIT
 pin=()
 if [ -n "${LOADGEN_CPUS:-}" ]; then pin=(taskset -c "$LOADGEN_CPUS"); fi
-lt() { "${pin[@]}" target/release/floorloc-loadtest --target "http://127.0.0.1:$port" --quiet --json "$@"; }
+read -r -a extra <<<"${LOADTEST_ARGS:-}"
+lt() { "${pin[@]}" target/release/floorloc-loadtest --target "http://127.0.0.1:$port" --quiet --json "${extra[@]}" "$@"; }
 rss() { awk '/VmRSS/ {print $2}' "/proc/$server/status"; }
 # The port answers once the model is loaded; PutFloorplan then encodes the plan.
 plan=examples/demo/floorplan.png

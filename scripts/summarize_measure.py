@@ -23,6 +23,13 @@ def line(name: str, r: dict) -> str:
 for name in ["unary_c1", "stream_c1", "sequence_c1", "unary_c4", "overload", "unary_c1_after"]:
     print(line(name, load(name)))
 single, seq = load("stream_c1"), load("sequence_c1")
+for name, r in [("stream", single), ("sequence", seq)]:
+    st = r["server_timings"]["mean_ms"]
+    model = st.get("encode", 0) + st.get("aggregate", 0) + st.get("fuse", 0)
+    mean = r["latency_ms"]["mean"]
+    print(f"service overhead, {name} concurrency 1: {mean - model:.3f} of {mean:.3f} ms mean latency = "
+          f"{100 * (mean - model) / mean:.1f} % (everything but the model stages; frames "
+          f"{r.get('frame_format', 'encoded')}, {r.get('frame_bytes', 0):.0f} bytes)")
 print(f"sequence / single p50: {seq['latency_ms']['p50'] / single['latency_ms']['p50']:.2f}")
 pairs = sorted(load(f"pair_sequence_{i}")["latency_ms"]["p50"] / load(f"pair_stream_{i}")["latency_ms"]["p50"]
                for i in range(1, 6)

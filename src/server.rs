@@ -20,6 +20,10 @@ use crate::service::{App, PutFloorplan};
 
 /// Room for the other fields of a request beside its image.
 const ENVELOPE: usize = 64 * 1024;
+/// HTTP/2 flow-control windows the server grants: room for several frames
+/// of a stream in flight, and for several streams of a connection.
+const STREAM_WINDOW: u32 = 1 << 20;
+const CONNECTION_WINDOW: u32 = 4 << 20;
 
 pub struct Listeners {
     pub grpc: TcpListener,
@@ -81,6 +85,10 @@ pub async fn serve(
     );
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let grpc = Server::builder()
+        // HTTP/2's default windows (64 KiB) let a client send fewer than two
+        // raw 128x96 frames before it waits for the server's window update
+        .initial_stream_window_size(Some(STREAM_WINDOW))
+        .initial_connection_window_size(Some(CONNECTION_WINDOW))
         .layer(GrpcLayer::new(app.metrics.clone(), hint))
         .add_service(health)
         .add_service(reflection)
