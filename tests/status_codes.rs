@@ -77,6 +77,24 @@ async fn invalid_argument_for_bad_images_ids_and_scales() {
     let mut no_frame = localize(Vec::new());
     no_frame.frame = None;
     assert_eq!(loc.localize(no_frame).await.unwrap_err().code(), Code::InvalidArgument);
+    // raw frames: both forms, no format, a length that does not match, a
+    // claimed size past the limits; each names what is wrong
+    let raw = |image: Vec<u8>, format: pb::PixelFormat, width: u32, data: Vec<u8>| pb::LocalizeRequest {
+        frame: Some(pb::Frame { image, raw: Some(pb::RawImage { width, height: 2, format: format.into(), data }) }),
+        ..localize(Vec::new())
+    };
+    for (req, words) in [
+        (raw(png(4, 2, [1, 2, 3]), pb::PixelFormat::Rgb8, 4, vec![0; 24]), "has both image and raw"),
+        (raw(Vec::new(), pb::PixelFormat::Unspecified, 4, vec![0; 24]), "frame.raw.format: is not set"),
+        (raw(Vec::new(), pb::PixelFormat::Rgb8, 4, vec![0; 23]), "needs width * height * 3 = 24"),
+        (raw(Vec::new(), pb::PixelFormat::Rgb8, 5000, vec![0; 24]), "pixels a side"),
+    ] {
+        let err = loc.localize(req).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{}", err.message());
+        assert!(err.message().contains(words), "{} lacks {words}", err.message());
+    }
+    let ok_raw = loc.localize(raw(Vec::new(), pb::PixelFormat::Rgb8, 4, vec![9; 24])).await;
+    assert!(ok_raw.is_ok(), "a well-formed raw frame is answered: {ok_raw:?}");
     let mut big_k = localize(png(16, 16, [1, 2, 3]));
     big_k.options = Some(pb::LocalizeOptions { top_k: 33, heatmap_size: 0 });
     assert_eq!(loc.localize(big_k).await.unwrap_err().code(), Code::InvalidArgument);
