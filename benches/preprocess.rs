@@ -1,14 +1,14 @@
 //! A frame's way into the model: bytes -> RGB (with the limit checks) ->
 //! resize with the aspect kept, normalise, pad. Timed on the bundle's own
 //! fixture frame, on a camera-sized JPEG made from it, on one at the
-//! model's input size, and on the fixture floorplan at the floorplan input
-//! size.
+//! model's input size, on the same as raw RGB8 and NV12 pixels, and on the
+//! fixture floorplan at the floorplan input size.
 
 use std::io::Cursor;
 use std::path::Path;
 
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use floorloc::engine::decode::{decode, ImageLimits};
+use criterion::{criterion_group, criterion_main, BatchSize, BenchmarkId, Criterion, Throughput};
+use floorloc::engine::decode::{decode, FrameImage, ImageLimits};
 use floorloc::engine::manifest::Manifest;
 use floorloc::engine::preprocess::preprocess;
 use image::imageops::FilterType;
@@ -59,6 +59,25 @@ fn bench(c: &mut Criterion) {
         });
         g.bench_with_input(BenchmarkId::new("decode_and_preprocess", name), bytes, |b, bytes| {
             b.iter(|| preprocess(&decode(bytes, &limits()).expect("decodes").rgb, *size, &spec.normalize))
+        });
+    }
+    // raw frames at the model's size: the checks (and for NV12 the colour
+    // conversion), then the copy that normalises
+    let small = decode(&resized_jpeg(&frame, 128, 96), &limits()).expect("decodes").rgb;
+    let (w, h) = small.dimensions();
+    let luma: Vec<u8> = small.pixels().map(|p| p[1]).collect();
+    let nv12 = [luma, vec![128u8; (w as usize).div_ceil(2) * (h as usize).div_ceil(2) * 2]].concat();
+    let raws = [
+        ("raw_rgb8_128x96", FrameImage::Rgb8 { width: w, height: h, data: small.into_raw() }),
+        ("raw_nv12_128x96", FrameImage::Nv12 { width: w, height: h, data: nv12 }),
+    ];
+    for (name, raw) in &raws {
+        g.bench_with_input(BenchmarkId::new("raw_and_preprocess", name), raw, |b, raw| {
+            b.iter_batched(
+                || raw.clone(),
+                |raw| preprocess(&raw.into_rgb(&limits()).expect("valid"), spec.image_size, &spec.normalize),
+                BatchSize::SmallInput,
+            )
         });
     }
     g.finish();

@@ -88,13 +88,16 @@ async fn invalid_argument_for_bad_images_ids_and_scales() {
         (raw(Vec::new(), pb::PixelFormat::Unspecified, 4, vec![0; 24]), "frame.raw.format: is not set"),
         (raw(Vec::new(), pb::PixelFormat::Rgb8, 4, vec![0; 23]), "needs width * height * 3 = 24"),
         (raw(Vec::new(), pb::PixelFormat::Rgb8, 5000, vec![0; 24]), "pixels a side"),
+        (raw(Vec::new(), pb::PixelFormat::Nv12, 4, vec![0; 24]), "NV12 image is 24 bytes; it needs"),
     ] {
         let err = loc.localize(req).await.unwrap_err();
         assert_eq!(err.code(), Code::InvalidArgument, "{}", err.message());
         assert!(err.message().contains(words), "{} lacks {words}", err.message());
     }
-    let ok_raw = loc.localize(raw(Vec::new(), pb::PixelFormat::Rgb8, 4, vec![9; 24])).await;
-    assert!(ok_raw.is_ok(), "a well-formed raw frame is answered: {ok_raw:?}");
+    for (format, len) in [(pb::PixelFormat::Rgb8, 24), (pb::PixelFormat::Nv12, 4 * 2 + 2 * 1 * 2)] {
+        let ok_raw = loc.localize(raw(Vec::new(), format, 4, vec![9; len])).await;
+        assert!(ok_raw.is_ok(), "a well-formed {format:?} frame is answered: {ok_raw:?}");
+    }
     let mut big_k = localize(png(16, 16, [1, 2, 3]));
     big_k.options = Some(pb::LocalizeOptions { top_k: 33, heatmap_size: 0 });
     assert_eq!(loc.localize(big_k).await.unwrap_err().code(), Code::InvalidArgument);

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
 
-use crate::frames::FrameForm;
+use crate::frames::{FrameForm, RawFormat};
 
 /// The longest run allowed, whatever is asked.
 pub const MAX_DURATION: Duration = Duration::from_secs(600);
@@ -86,10 +86,15 @@ pub struct Args {
     #[arg(long)]
     pub frames: Option<PathBuf>,
 
-    /// Send each frame as raw RGB8 pixels (decoded once before the run),
-    /// which the server does not have to decode, instead of its file's bytes.
+    /// Send each frame as raw pixels (decoded once before the run, RGB8
+    /// unless --raw-format says otherwise), which the server does not have
+    /// to decode, instead of its file's bytes.
     #[arg(long)]
     pub raw: bool,
+
+    /// With --raw: the pixel format.
+    #[arg(long, value_enum, default_value = "rgb8")]
+    pub raw_format: RawFormat,
 
     /// Resize each frame once before the run so that its longer side is this
     /// many pixels (the shipped model's input: 128); without --raw it is
@@ -239,7 +244,7 @@ impl Args {
             connections: self.connections,
             warmup: self.warmup,
             frames: self.frames,
-            frame_form: FrameForm { raw: self.raw, side: self.frame_side },
+            frame_form: FrameForm { raw: self.raw.then_some(self.raw_format), side: self.frame_side },
             building: self.building,
             floor: self.floor,
             put_floorplan,

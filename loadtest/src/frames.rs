@@ -12,11 +12,31 @@ use image::{ImageFormat, RgbImage};
 
 use crate::proto as pb;
 
+/// Raw pixel formats the load generator can send.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RawFormat {
+    /// Packed RGB, 3 bytes a pixel.
+    Rgb8,
+    /// YUV 4:2:0 (luma, then Cb Cr interleaved at half size), full-range
+    /// BT.601: what a phone camera gives.
+    Nv12,
+}
+
+impl RawFormat {
+    /// The name the report gives the frames.
+    pub fn label(self) -> &'static str {
+        match self {
+            RawFormat::Rgb8 => "raw_rgb8",
+            RawFormat::Nv12 => "raw_nv12",
+        }
+    }
+}
+
 /// How each frame goes on the wire.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FrameForm {
-    /// Raw RGB8 pixels instead of PNG / JPEG bytes.
-    pub raw: bool,
+    /// Raw pixels of this format instead of PNG / JPEG bytes.
+    pub raw: Option<RawFormat>,
     /// Resized first so that the longer side is this many pixels.
     pub side: Option<u32>,
 }
@@ -68,7 +88,7 @@ fn format_of(path: &Path) -> Option<ImageFormat> {
 
 /// One file's bytes as the frame to send.
 pub fn prepare(bytes: Vec<u8>, format: ImageFormat, form: FrameForm) -> anyhow::Result<pb::Frame> {
-    if !form.raw && form.side.is_none() {
+    if form.raw.is_none() && form.side.is_none() {
         return Ok(pb::Frame { image: bytes, raw: None });
     }
     let mut rgb = image::load_from_memory_with_format(&bytes, format)?.into_rgb8();
@@ -78,13 +98,46 @@ pub fn prepare(bytes: Vec<u8>, format: ImageFormat, form: FrameForm) -> anyhow::
             rgb = image::imageops::resize(&rgb, w, h, FilterType::Triangle);
         }
     }
-    if form.raw {
+    if let Some(raw) = form.raw {
         let (width, height) = rgb.dimensions();
-        let data = rgb.into_raw();
-        let format = pb::PixelFormat::Rgb8.into();
-        return Ok(pb::Frame { image: Vec::new(), raw: Some(pb::RawImage { width, height, format, data }) });
+        let (format, data) = match raw {
+            RawFormat::Rgb8 => (pb::PixelFormat::Rgb8, rgb.into_raw()),
+            RawFormat::Nv12 => (pb::PixelFormat::Nv12, to_nv12(&rgb)),
+        };
+        let raw = pb::RawImage { width, height, format: format.into(), data };
+        return Ok(pb::Frame { image: Vec::new(), raw: Some(raw) });
     }
     Ok(pb::Frame { image: encode(&rgb, format)?, raw: None })
+}
+
+/// RGB to full-range BT.601 NV12 (JPEG's forward formulas); each chroma
+/// sample is the mean of the 2x2 pixels it covers (those inside the image).
+fn to_nv12(rgb: &RgbImage) -> Vec<u8> {
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    let px = |x: usize, y: usize| rgb.get_pixel(x as u32, y as u32).0.map(f64::from);
+    let mut out: Vec<u8> = Vec::with_capacity(w * h + w.div_ceil(2) * h.div_ceil(2) * 2);
+    for y in 0..h {
+        for x in 0..w {
+            let [r, g, b] = px(x, y);
+            out.push((0.299 * r + 0.587 * g + 0.114 * b).round().clamp(0.0, 255.0) as u8);
+        }
+    }
+    for cy in 0..h.div_ceil(2) {
+        for cx in 0..w.div_ceil(2) {
+            let (mut cb, mut cr, mut n) = (0.0, 0.0, 0.0);
+            for (x, y) in [(2 * cx, 2 * cy), (2 * cx + 1, 2 * cy), (2 * cx, 2 * cy + 1), (2 * cx + 1, 2 * cy + 1)] {
+                if x < w && y < h {
+                    let [r, g, b] = px(x, y);
+                    cb += 128.0 - 0.168_736 * r - 0.331_264 * g + 0.5 * b;
+                    cr += 128.0 + 0.5 * r - 0.418_688 * g - 0.081_312 * b;
+                    n += 1.0;
+                }
+            }
+            out.push((cb / n).round().clamp(0.0, 255.0) as u8);
+            out.push((cr / n).round().clamp(0.0, 255.0) as u8);
+        }
+    }
+    out
 }
 
 /// The longer side made `side`, the aspect kept (rounded, at least 1).
@@ -122,7 +175,7 @@ mod tests {
     #[test]
     fn files_go_as_they_are_unless_asked_otherwise() {
         let bytes = jpeg(40, 30);
-        let plain = FrameForm { raw: false, side: None };
+        let plain = FrameForm { raw: None, side: None };
         let f = prepare(bytes.clone(), ImageFormat::Jpeg, plain).unwrap();
         assert_eq!((f.image, f.raw), (bytes, None));
     }
@@ -131,18 +184,34 @@ mod tests {
     fn raw_frames_carry_the_decoded_pixels_at_the_asked_size() {
         let bytes = jpeg(40, 30);
         let decoded = image::load_from_memory(&bytes).unwrap().into_rgb8();
-        let raw = prepare(bytes.clone(), ImageFormat::Jpeg, FrameForm { raw: true, side: None }).unwrap();
+        let raw =
+            prepare(bytes.clone(), ImageFormat::Jpeg, FrameForm { raw: Some(RawFormat::Rgb8), side: None }).unwrap();
         let r = raw.raw.expect("raw");
         assert!(raw.image.is_empty());
         assert_eq!((r.width, r.height, r.format), (40, 30, pb::PixelFormat::Rgb8 as i32));
         assert_eq!(r.data, decoded.into_raw());
-        let small = prepare(bytes, ImageFormat::Jpeg, FrameForm { raw: true, side: Some(16) }).unwrap().raw.unwrap();
+        let small = prepare(bytes, ImageFormat::Jpeg, FrameForm { raw: Some(RawFormat::Rgb8), side: Some(16) })
+            .unwrap()
+            .raw
+            .unwrap();
         assert_eq!((small.width, small.height, small.data.len()), (16, 12, 16 * 12 * 3));
     }
 
     #[test]
+    fn nv12_frames_have_both_planes() {
+        let f = prepare(jpeg(40, 30), ImageFormat::Jpeg, FrameForm { raw: Some(RawFormat::Nv12), side: Some(15) });
+        let r = f.unwrap().raw.expect("raw");
+        // 15x11: the chroma plane is 8x6 pairs
+        assert_eq!((r.width, r.height, r.format), (15, 11, pb::PixelFormat::Nv12 as i32));
+        assert_eq!(r.data.len(), 15 * 11 + 8 * 6 * 2);
+        // grey has no chroma
+        let grey = to_nv12(&RgbImage::from_pixel(3, 3, image::Rgb([77, 77, 77])));
+        assert_eq!(grey, [vec![77; 9], vec![128; 8]].concat());
+    }
+
+    #[test]
     fn a_resized_encoded_frame_is_a_jpeg_of_that_size() {
-        let f = prepare(jpeg(40, 30), ImageFormat::Jpeg, FrameForm { raw: false, side: Some(20) }).unwrap();
+        let f = prepare(jpeg(40, 30), ImageFormat::Jpeg, FrameForm { raw: None, side: Some(20) }).unwrap();
         assert!(f.raw.is_none());
         let img = image::load_from_memory_with_format(&f.image, ImageFormat::Jpeg).unwrap();
         assert_eq!((img.width(), img.height()), (20, 15));

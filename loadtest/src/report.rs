@@ -56,7 +56,7 @@ pub struct Report {
     pub offered_rate: Option<f64>,
     pub sequence_length: u32,
     pub frames: usize,
-    /// "encoded" (the files' PNG / JPEG bytes) or "raw_rgb8".
+    /// "encoded" (the files' PNG / JPEG bytes), "raw_rgb8" or "raw_nv12".
     pub frame_format: &'static str,
     /// The longer side the frames were resized to before the run, if asked.
     pub frame_side: Option<u32>,
@@ -106,7 +106,7 @@ impl Report {
             offered_rate: plan.rate,
             sequence_length: plan.sequence_length,
             frames,
-            frame_format: if plan.frame_form.raw { "raw_rgb8" } else { "encoded" },
+            frame_format: plan.frame_form.raw.map_or("encoded", |f| f.label()),
             frame_side: plan.frame_form.side,
             frame_bytes,
             count: rec.done(),

@@ -42,10 +42,8 @@ pub enum DecodeError {
     TooLarge { width: u32, height: u32, max_side: u32, max_pixels: u64 },
     #[error("the {format} image cannot be decoded: {reason}")]
     Corrupt { format: &'static str, reason: String },
-    #[error(
-        "the raw {width}x{height} {format} image is {got} bytes; it needs width * height * {per_pixel} = {expected}"
-    )]
-    RawLength { width: u32, height: u32, format: &'static str, per_pixel: usize, got: usize, expected: usize },
+    #[error("the raw {width}x{height} {format} image is {got} bytes; it needs {rule} = {expected}")]
+    RawLength { width: u32, height: u32, format: &'static str, rule: &'static str, got: usize, expected: usize },
 }
 
 /// A camera frame as the client sent it.
@@ -55,6 +53,9 @@ pub enum FrameImage {
     Encoded(Vec<u8>),
     /// Packed 8-bit RGB, row-major from the top-left.
     Rgb8 { width: u32, height: u32, data: Vec<u8> },
+    /// YUV 4:2:0: the luma plane, then Cb and Cr interleaved at half the
+    /// size each way (rounded up); full-range BT.601.
+    Nv12 { width: u32, height: u32, data: Vec<u8> },
 }
 
 impl Default for FrameImage {
@@ -77,15 +78,62 @@ impl FrameImage {
                         width,
                         height,
                         format: "RGB8",
-                        per_pixel: 3,
+                        rule: "width * height * 3",
                         got: data.len(),
                         expected,
                     });
                 }
                 Ok(RgbImage::from_raw(width, height, data).expect("the length was checked"))
             }
+            FrameImage::Nv12 { width, height, data } => {
+                check_dimensions(width, height, limits)?;
+                let (w, h) = (width as usize, height as usize);
+                let expected = w * h + w.div_ceil(2) * h.div_ceil(2) * 2;
+                if data.len() != expected {
+                    return Err(DecodeError::RawLength {
+                        width,
+                        height,
+                        format: "NV12",
+                        rule: "width * height + 2 * ceil(width / 2) * ceil(height / 2)",
+                        got: data.len(),
+                        expected,
+                    });
+                }
+                Ok(nv12_to_rgb(&data, w, h))
+            }
         }
     }
+}
+
+/// Full-range BT.601 YCbCr (JPEG's, JFIF) to RGB, each chroma sample
+/// shared by the 2x2 pixels it covers. The products are integers scaled by
+/// 2^16, rounded to the nearest level and clamped; a chroma pair's three
+/// terms are computed once for its pixels of a row.
+fn nv12_to_rgb(data: &[u8], w: usize, h: usize) -> RgbImage {
+    const HALF: i32 = 1 << 15;
+    // 1.402, 0.344136, 0.714136, 1.772 scaled by 2^16
+    const CR_R: i32 = 91_881;
+    const CB_G: i32 = 22_554;
+    const CR_G: i32 = 46_802;
+    const CB_B: i32 = 116_130;
+    let (luma, chroma) = data.split_at(w * h);
+    let pairs = 2 * w.div_ceil(2);
+    let mut out = vec![0u8; w * h * 3];
+    let level = |v: i32| (v >> 16).clamp(0, 255) as u8;
+    for (y, (orow, lrow)) in out.chunks_exact_mut(3 * w).zip(luma.chunks_exact(w)).enumerate() {
+        let crow = &chroma[(y / 2) * pairs..(y / 2 + 1) * pairs];
+        for ((px2, l2), c) in orow.chunks_mut(6).zip(lrow.chunks(2)).zip(crow.chunks_exact(2)) {
+            let (cb, cr) = (i32::from(c[0]) - 128, i32::from(c[1]) - 128);
+            let (r, g, b) = (CR_R * cr + HALF, HALF - CB_G * cb - CR_G * cr, CB_B * cb + HALF);
+            for (px, &l) in px2.chunks_exact_mut(3).zip(l2) {
+                let l = i32::from(l) << 16;
+                px[0] = level(l + r);
+                px[1] = level(l + g);
+                px[2] = level(l + b);
+            }
+        }
+    }
+    RgbImage::from_raw(w as u32, h as u32, out).expect("w * h * 3 bytes")
 }
 
 fn check_dimensions(width: u32, height: u32, limits: &ImageLimits) -> Result<(), DecodeError> {
@@ -211,7 +259,14 @@ mod tests {
         let short = FrameImage::Rgb8 { width: 4, height: 3, data: data[1..].to_vec() };
         assert_eq!(
             short.into_rgb(&LIMITS).err(),
-            Some(DecodeError::RawLength { width: 4, height: 3, format: "RGB8", per_pixel: 3, got: 35, expected: 36 })
+            Some(DecodeError::RawLength {
+                width: 4,
+                height: 3,
+                format: "RGB8",
+                rule: "width * height * 3",
+                got: 35,
+                expected: 36
+            })
         );
         let empty = FrameImage::Rgb8 { width: 0, height: 3, data: Vec::new() };
         assert!(matches!(empty.into_rgb(&LIMITS), Err(DecodeError::TooLarge { width: 0, .. })));
@@ -220,6 +275,61 @@ mod tests {
         assert!(matches!(huge.into_rgb(&LIMITS), Err(DecodeError::TooLarge { width: 65, .. })));
         let many = FrameImage::Rgb8 { width: 64, height: 64, data: vec![0; 64 * 64 * 3] };
         assert!(matches!(many.into_rgb(&LIMITS), Err(DecodeError::TooLarge { .. })));
+    }
+
+    /// RGB -> full-range BT.601 NV12 (the JFIF forward formulas), each
+    /// chroma sample the mean of its 2x2 pixels.
+    fn to_nv12(rgb: &RgbImage) -> Vec<u8> {
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        let px = |x: usize, y: usize| rgb.get_pixel(x.min(w - 1) as u32, y.min(h - 1) as u32).0.map(f64::from);
+        let mut out: Vec<u8> = (0..w * h)
+            .map(|i| {
+                let [r, g, b] = px(i % w, i / w);
+                (0.299 * r + 0.587 * g + 0.114 * b).round() as u8
+            })
+            .collect();
+        for cy in 0..h.div_ceil(2) {
+            for cx in 0..w.div_ceil(2) {
+                let (mut cb, mut cr) = (0.0, 0.0);
+                for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                    let [r, g, b] = px(2 * cx + dx, 2 * cy + dy);
+                    cb += 128.0 - 0.168736 * r - 0.331264 * g + 0.5 * b;
+                    cr += 128.0 + 0.5 * r - 0.418688 * g - 0.081312 * b;
+                }
+                out.push((cb / 4.0).round() as u8);
+                out.push((cr / 4.0).round() as u8);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn nv12_converts_like_a_jpegs_ycbcr() {
+        // flat colours convert exactly back, within a level of rounding
+        for colour in [[255, 255, 255], [0, 0, 0], [200, 30, 60], [20, 140, 230], [128, 128, 128]] {
+            let rgb = RgbImage::from_pixel(6, 4, image::Rgb(colour));
+            let got = FrameImage::Nv12 { width: 6, height: 4, data: to_nv12(&rgb) }.into_rgb(&LIMITS).unwrap();
+            for p in got.pixels() {
+                for c in 0..3 {
+                    assert!(p[c].abs_diff(colour[c]) <= 1, "{colour:?} -> {:?}", p.0);
+                }
+            }
+        }
+        // a colour per 2x2 block, at odd sizes (the last chroma column and
+        // row cover one pixel): each chroma sample lands on its own block
+        let blocks = [[250, 10, 10], [10, 250, 10], [10, 10, 250], [200, 200, 20], [20, 200, 200], [90, 60, 30]];
+        let rgb = RgbImage::from_fn(5, 3, |x, y| image::Rgb(blocks[(y / 2 * 3 + x / 2) as usize]));
+        let nv12 = to_nv12(&rgb);
+        assert_eq!(nv12.len(), 5 * 3 + 3 * 2 * 2);
+        let got = FrameImage::Nv12 { width: 5, height: 3, data: nv12 }.into_rgb(&LIMITS).unwrap();
+        assert_eq!(got.dimensions(), (5, 3));
+        for (a, b) in got.pixels().zip(rgb.pixels()) {
+            for c in 0..3 {
+                assert!(a[c].abs_diff(b[c]) <= 1, "{:?} vs {:?}", a.0, b.0);
+            }
+        }
+        let short = FrameImage::Nv12 { width: 5, height: 3, data: vec![0; 26] };
+        assert!(matches!(short.into_rgb(&LIMITS), Err(DecodeError::RawLength { expected: 27, got: 26, .. })));
     }
 
     #[test]

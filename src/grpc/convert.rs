@@ -27,13 +27,14 @@ pub fn frame_image(frame: pb::Frame) -> Result<FrameImage, ServiceError> {
     }
     match pb::PixelFormat::try_from(format) {
         Ok(pb::PixelFormat::Rgb8) => Ok(FrameImage::Rgb8 { width, height, data }),
+        Ok(pb::PixelFormat::Nv12) => Ok(FrameImage::Nv12 { width, height, data }),
         Ok(pb::PixelFormat::Unspecified) => Err(ServiceError::invalid(
             "frame.raw.format",
-            "is not set: say which format the pixels are (PIXEL_FORMAT_RGB8)",
+            "is not set: say which format the pixels are (PIXEL_FORMAT_RGB8 or PIXEL_FORMAT_NV12)",
         )),
         Err(_) => Err(ServiceError::invalid(
             "frame.raw.format",
-            format!("{format} is not a known PixelFormat (PIXEL_FORMAT_RGB8 is)"),
+            format!("{format} is not a known PixelFormat (PIXEL_FORMAT_RGB8 and PIXEL_FORMAT_NV12 are)"),
         )),
     }
 }
@@ -208,6 +209,8 @@ mod tests {
         assert_eq!(frame_image(jpeg).unwrap(), FrameImage::Encoded(vec![0xff, 0xd8]));
         let rgb = pb::Frame { image: Vec::new(), raw: raw(pb::PixelFormat::Rgb8 as i32, vec![1; 6]) };
         assert_eq!(frame_image(rgb).unwrap(), FrameImage::Rgb8 { width: 2, height: 1, data: vec![1; 6] });
+        let nv12 = pb::Frame { image: Vec::new(), raw: raw(pb::PixelFormat::Nv12 as i32, vec![1; 4]) };
+        assert_eq!(frame_image(nv12).unwrap(), FrameImage::Nv12 { width: 2, height: 1, data: vec![1; 4] });
         // an empty frame is left to the decoder, which names it empty
         assert_eq!(frame_image(pb::Frame::default()).unwrap(), FrameImage::Encoded(Vec::new()));
     }
