@@ -94,6 +94,7 @@ async fn invalid_argument_for_bad_images_ids_and_scales() {
         assert_eq!(err.code(), Code::InvalidArgument, "{}", err.message());
         assert!(err.message().contains(words), "{} lacks {words}", err.message());
     }
+    // NV12 of 4x2: 8 bytes of luma, then 2x1 chroma pairs
     for (format, len) in [(pb::PixelFormat::Rgb8, 24), (pb::PixelFormat::Nv12, 4 * 2 + 4)] {
         let ok_raw = loc.localize(raw(Vec::new(), format, 4, vec![9; len])).await;
         assert!(ok_raw.is_ok(), "a well-formed {format:?} frame is answered: {ok_raw:?}");
