@@ -8,7 +8,7 @@ use std::io::Cursor;
 use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, BatchSize, BenchmarkId, Criterion, Throughput};
-use floorloc::engine::decode::{decode, FrameImage, ImageLimits};
+use floorloc::engine::decode::{decode, FrameImage, ImageLimits, RawFormat};
 use floorloc::engine::manifest::Manifest;
 use floorloc::engine::preprocess::preprocess;
 use image::imageops::FilterType;
@@ -68,8 +68,8 @@ fn bench(c: &mut Criterion) {
     let luma: Vec<u8> = small.pixels().map(|p| p[1]).collect();
     let nv12 = [luma, vec![128u8; (w as usize).div_ceil(2) * (h as usize).div_ceil(2) * 2]].concat();
     let raws = [
-        ("raw_rgb8_128x96", FrameImage::Rgb8 { width: w, height: h, data: small.into_raw() }),
-        ("raw_nv12_128x96", FrameImage::Nv12 { width: w, height: h, data: nv12 }),
+        ("raw_rgb8_128x96", FrameImage::Raw { format: RawFormat::Rgb8, width: w, height: h, data: small.into_raw() }),
+        ("raw_nv12_128x96", FrameImage::Raw { format: RawFormat::Nv12, width: w, height: h, data: nv12 }),
     ];
     for (name, raw) in &raws {
         g.bench_with_input(BenchmarkId::new("raw_and_preprocess", name), raw, |b, raw| {

@@ -1,6 +1,7 @@
 //! Image bytes -> 8-bit RGB, with limits checked before the full decode so
 //! a small file that claims huge dimensions costs nothing. A frame may also
-//! come as raw RGB pixels, which are checked and taken as they are.
+//! come as raw pixels (RGB8 or NV12), which are checked and taken as they are
+//! or converted.
 
 use std::io::Cursor;
 
@@ -51,11 +52,18 @@ pub enum DecodeError {
 pub enum FrameImage {
     /// PNG or JPEG bytes.
     Encoded(Vec<u8>),
-    /// Packed 8-bit RGB, row-major from the top-left.
-    Rgb8 { width: u32, height: u32, data: Vec<u8> },
+    /// Pixels as they are, row-major from the top-left.
+    Raw { format: RawFormat, width: u32, height: u32, data: Vec<u8> },
+}
+
+/// How a raw frame's bytes hold its pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RawFormat {
+    /// Packed 8-bit RGB.
+    Rgb8,
     /// YUV 4:2:0: the luma plane, then Cb and Cr interleaved at half the
     /// size each way (rounded up); full-range BT.601.
-    Nv12 { width: u32, height: u32, data: Vec<u8> },
+    Nv12,
 }
 
 impl Default for FrameImage {
@@ -66,42 +74,30 @@ impl Default for FrameImage {
 
 impl FrameImage {
     /// The frame's pixels: decoded, or raw ones checked against the same
-    /// limits and taken without a copy.
+    /// limits and their length, then taken without a copy (RGB8) or
+    /// converted (NV12).
     pub fn into_rgb(self, limits: &ImageLimits) -> Result<RgbImage, DecodeError> {
-        match self {
-            FrameImage::Encoded(bytes) => decode(&bytes, limits).map(|d| d.rgb),
-            FrameImage::Rgb8 { width, height, data } => {
-                check_dimensions(width, height, limits)?;
-                let expected = width as usize * height as usize * 3;
-                if data.len() != expected {
-                    return Err(DecodeError::RawLength {
-                        width,
-                        height,
-                        format: "RGB8",
-                        rule: "width * height * 3",
-                        got: data.len(),
-                        expected,
-                    });
-                }
-                Ok(RgbImage::from_raw(width, height, data).expect("the length was checked"))
-            }
-            FrameImage::Nv12 { width, height, data } => {
-                check_dimensions(width, height, limits)?;
-                let (w, h) = (width as usize, height as usize);
-                let expected = w * h + w.div_ceil(2) * h.div_ceil(2) * 2;
-                if data.len() != expected {
-                    return Err(DecodeError::RawLength {
-                        width,
-                        height,
-                        format: "NV12",
-                        rule: "width * height + 2 * ceil(width / 2) * ceil(height / 2)",
-                        got: data.len(),
-                        expected,
-                    });
-                }
-                Ok(nv12_to_rgb(&data, w, h))
-            }
+        let (format, width, height, data) = match self {
+            FrameImage::Encoded(bytes) => return decode(&bytes, limits).map(|d| d.rgb),
+            FrameImage::Raw { format, width, height, data } => (format, width, height, data),
+        };
+        check_dimensions(width, height, limits)?;
+        let (w, h) = (width as usize, height as usize);
+        let (name, rule, expected) = match format {
+            RawFormat::Rgb8 => ("RGB8", "width * height * 3", w * h * 3),
+            RawFormat::Nv12 => (
+                "NV12",
+                "width * height + 2 * ceil(width / 2) * ceil(height / 2)",
+                w * h + w.div_ceil(2) * h.div_ceil(2) * 2,
+            ),
+        };
+        if data.len() != expected {
+            return Err(DecodeError::RawLength { width, height, format: name, rule, got: data.len(), expected });
         }
+        Ok(match format {
+            RawFormat::Rgb8 => RgbImage::from_raw(width, height, data).expect("the length was checked"),
+            RawFormat::Nv12 => nv12_to_rgb(&data, w, h),
+        })
     }
 }
 
@@ -253,10 +249,12 @@ mod tests {
     #[test]
     fn raw_rgb_is_taken_as_it_is_once_its_size_checks() {
         let data: Vec<u8> = (0..4 * 3 * 3).map(|v| v as u8).collect();
-        let rgb = FrameImage::Rgb8 { width: 4, height: 3, data: data.clone() }.into_rgb(&LIMITS).unwrap();
+        let rgb = FrameImage::Raw { format: RawFormat::Rgb8, width: 4, height: 3, data: data.clone() }
+            .into_rgb(&LIMITS)
+            .unwrap();
         assert_eq!((rgb.dimensions(), rgb.as_raw()), ((4, 3), &data));
         assert_eq!(rgb.get_pixel(1, 0).0, [3, 4, 5]);
-        let short = FrameImage::Rgb8 { width: 4, height: 3, data: data[1..].to_vec() };
+        let short = FrameImage::Raw { format: RawFormat::Rgb8, width: 4, height: 3, data: data[1..].to_vec() };
         assert_eq!(
             short.into_rgb(&LIMITS).err(),
             Some(DecodeError::RawLength {
@@ -268,12 +266,12 @@ mod tests {
                 expected: 36
             })
         );
-        let empty = FrameImage::Rgb8 { width: 0, height: 3, data: Vec::new() };
+        let empty = FrameImage::Raw { format: RawFormat::Rgb8, width: 0, height: 3, data: Vec::new() };
         assert!(matches!(empty.into_rgb(&LIMITS), Err(DecodeError::TooLarge { width: 0, .. })));
         // the limits come before the length: a huge claim is refused as such
-        let huge = FrameImage::Rgb8 { width: 65, height: 2, data: vec![0; 65 * 2 * 3] };
+        let huge = FrameImage::Raw { format: RawFormat::Rgb8, width: 65, height: 2, data: vec![0; 65 * 2 * 3] };
         assert!(matches!(huge.into_rgb(&LIMITS), Err(DecodeError::TooLarge { width: 65, .. })));
-        let many = FrameImage::Rgb8 { width: 64, height: 64, data: vec![0; 64 * 64 * 3] };
+        let many = FrameImage::Raw { format: RawFormat::Rgb8, width: 64, height: 64, data: vec![0; 64 * 64 * 3] };
         assert!(matches!(many.into_rgb(&LIMITS), Err(DecodeError::TooLarge { .. })));
     }
 
@@ -308,7 +306,9 @@ mod tests {
         // flat colours convert exactly back, within a level of rounding
         for colour in [[255, 255, 255], [0, 0, 0], [200, 30, 60], [20, 140, 230], [128, 128, 128]] {
             let rgb = RgbImage::from_pixel(6, 4, image::Rgb(colour));
-            let got = FrameImage::Nv12 { width: 6, height: 4, data: to_nv12(&rgb) }.into_rgb(&LIMITS).unwrap();
+            let got = FrameImage::Raw { format: RawFormat::Nv12, width: 6, height: 4, data: to_nv12(&rgb) }
+                .into_rgb(&LIMITS)
+                .unwrap();
             for p in got.pixels() {
                 for c in 0..3 {
                     assert!(p[c].abs_diff(colour[c]) <= 1, "{colour:?} -> {:?}", p.0);
@@ -321,14 +321,15 @@ mod tests {
         let rgb = RgbImage::from_fn(5, 3, |x, y| image::Rgb(blocks[(y / 2 * 3 + x / 2) as usize]));
         let nv12 = to_nv12(&rgb);
         assert_eq!(nv12.len(), 5 * 3 + 3 * 2 * 2);
-        let got = FrameImage::Nv12 { width: 5, height: 3, data: nv12 }.into_rgb(&LIMITS).unwrap();
+        let got =
+            FrameImage::Raw { format: RawFormat::Nv12, width: 5, height: 3, data: nv12 }.into_rgb(&LIMITS).unwrap();
         assert_eq!(got.dimensions(), (5, 3));
         for (a, b) in got.pixels().zip(rgb.pixels()) {
             for c in 0..3 {
                 assert!(a[c].abs_diff(b[c]) <= 1, "{:?} vs {:?}", a.0, b.0);
             }
         }
-        let short = FrameImage::Nv12 { width: 5, height: 3, data: vec![0; 26] };
+        let short = FrameImage::Raw { format: RawFormat::Nv12, width: 5, height: 3, data: vec![0; 26] };
         assert!(matches!(short.into_rgb(&LIMITS), Err(DecodeError::RawLength { expected: 27, got: 26, .. })));
     }
 

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use crate::engine::decode::FrameImage;
+use crate::engine::decode::{FrameImage, RawFormat};
 use crate::engine::postprocess::Options;
 use crate::floorplans::Record;
 use crate::proto as pb;
@@ -26,8 +26,8 @@ pub fn frame_image(frame: pb::Frame) -> Result<FrameImage, ServiceError> {
         return Err(ServiceError::invalid("frame", "has both image and raw: set one"));
     }
     match pb::PixelFormat::try_from(format) {
-        Ok(pb::PixelFormat::Rgb8) => Ok(FrameImage::Rgb8 { width, height, data }),
-        Ok(pb::PixelFormat::Nv12) => Ok(FrameImage::Nv12 { width, height, data }),
+        Ok(pb::PixelFormat::Rgb8) => Ok(FrameImage::Raw { format: RawFormat::Rgb8, width, height, data }),
+        Ok(pb::PixelFormat::Nv12) => Ok(FrameImage::Raw { format: RawFormat::Nv12, width, height, data }),
         Ok(pb::PixelFormat::Unspecified) => Err(ServiceError::invalid(
             "frame.raw.format",
             "is not set: say which format the pixels are (PIXEL_FORMAT_RGB8 or PIXEL_FORMAT_NV12)",
@@ -208,9 +208,15 @@ mod tests {
         let jpeg = pb::Frame { image: vec![0xff, 0xd8], raw: None };
         assert_eq!(frame_image(jpeg).unwrap(), FrameImage::Encoded(vec![0xff, 0xd8]));
         let rgb = pb::Frame { image: Vec::new(), raw: raw(pb::PixelFormat::Rgb8 as i32, vec![1; 6]) };
-        assert_eq!(frame_image(rgb).unwrap(), FrameImage::Rgb8 { width: 2, height: 1, data: vec![1; 6] });
+        assert_eq!(
+            frame_image(rgb).unwrap(),
+            FrameImage::Raw { format: RawFormat::Rgb8, width: 2, height: 1, data: vec![1; 6] }
+        );
         let nv12 = pb::Frame { image: Vec::new(), raw: raw(pb::PixelFormat::Nv12 as i32, vec![1; 4]) };
-        assert_eq!(frame_image(nv12).unwrap(), FrameImage::Nv12 { width: 2, height: 1, data: vec![1; 4] });
+        assert_eq!(
+            frame_image(nv12).unwrap(),
+            FrameImage::Raw { format: RawFormat::Nv12, width: 2, height: 1, data: vec![1; 4] }
+        );
         // an empty frame is left to the decoder, which names it empty
         assert_eq!(frame_image(pb::Frame::default()).unwrap(), FrameImage::Encoded(Vec::new()));
     }

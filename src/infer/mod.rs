@@ -343,7 +343,7 @@ pub(crate) fn lower_priority(priority: WorkerPriority) {
 #[cfg(test)]
 mod frame_input_tests {
     use super::FrameInput;
-    use crate::engine::decode::{DecodeError, FrameImage, ImageLimits};
+    use crate::engine::decode::{DecodeError, FrameImage, ImageLimits, RawFormat};
     use crate::engine::manifest::Normalize;
 
     fn encoded(bytes: Vec<u8>) -> FrameInput {
@@ -385,11 +385,14 @@ mod frame_input_tests {
         image::DynamicImage::ImageRgb8(rgb.clone())
             .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
             .unwrap();
-        let (mut a, mut b) = (encoded(png), input(FrameImage::Rgb8 { width: 40, height: 30, data: rgb.into_raw() }));
+        let (mut a, mut b) = (
+            encoded(png),
+            input(FrameImage::Raw { format: RawFormat::Rgb8, width: 40, height: 30, data: rgb.into_raw() }),
+        );
         a.prepare().unwrap();
         b.prepare().unwrap();
         assert_eq!(a.ready().unwrap(), b.ready().unwrap());
-        let mut short = input(FrameImage::Rgb8 { width: 40, height: 30, data: vec![0; 10] });
+        let mut short = input(FrameImage::Raw { format: RawFormat::Rgb8, width: 40, height: 30, data: vec![0; 10] });
         assert!(matches!(short.prepare(), Err(DecodeError::RawLength { got: 10, .. })));
     }
 }
