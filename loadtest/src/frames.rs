@@ -22,16 +22,6 @@ pub enum RawFormat {
     Nv12,
 }
 
-impl RawFormat {
-    /// The name the report gives the frames.
-    pub fn label(self) -> &'static str {
-        match self {
-            RawFormat::Rgb8 => "raw_rgb8",
-            RawFormat::Nv12 => "raw_nv12",
-        }
-    }
-}
-
 /// How each frame goes on the wire.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FrameForm {
@@ -39,6 +29,17 @@ pub struct FrameForm {
     pub raw: Option<RawFormat>,
     /// Resized first so that the longer side is this many pixels.
     pub side: Option<u32>,
+}
+
+impl FrameForm {
+    /// The name the report gives the frames' format.
+    pub fn label(&self) -> &'static str {
+        match self.raw {
+            None => "encoded",
+            Some(RawFormat::Rgb8) => "raw_rgb8",
+            Some(RawFormat::Nv12) => "raw_nv12",
+        }
+    }
 }
 
 /// JPEG quality of a frame re-encoded at --frame-side (that of the

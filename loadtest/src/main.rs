@@ -47,7 +47,7 @@ async fn run(plan: Plan) -> anyhow::Result<()> {
     let (dir, frames) = frames::load(plan.frames.as_deref(), plan.frame_form)?;
     let frame_bytes = frames::mean_bytes(&frames);
     if !plan.json {
-        let form = plan.frame_form.raw.map_or("encoded", |f| f.label());
+        let form = plan.frame_form.label();
         eprintln!(
             "{} frames from {} ({form}, {frame_bytes:.0} bytes each on average); target {} ({})",
             frames.len(),

@@ -106,7 +106,7 @@ impl Report {
             offered_rate: plan.rate,
             sequence_length: plan.sequence_length,
             frames,
-            frame_format: plan.frame_form.raw.map_or("encoded", |f| f.label()),
+            frame_format: plan.frame_form.label(),
             frame_side: plan.frame_form.side,
             frame_bytes,
             count: rec.done(),

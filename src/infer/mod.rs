@@ -101,15 +101,16 @@ pub struct PostInput {
 pub enum FrameInput {
     /// Already a model input (the warm-up's blank frame).
     Ready(Preprocessed),
-    /// The client's image (encoded or raw), decoded and preprocessed by the worker.
-    Encoded { image: FrameImage, limits: ImageLimits, size: usize, normalize: Normalize },
+    /// The image the client sent (encoded or raw), decoded and
+    /// preprocessed by the worker.
+    Sent { image: FrameImage, limits: ImageLimits, size: usize, normalize: Normalize },
 }
 
 impl FrameInput {
-    /// Decodes, resizes, pads and normalises an encoded frame in place; a
+    /// Decodes, resizes, pads and normalises a sent frame in place; a
     /// ready one is left as it is.
     pub fn prepare(&mut self) -> Result<(), DecodeError> {
-        if let FrameInput::Encoded { image, limits, size, normalize } = self {
+        if let FrameInput::Sent { image, limits, size, normalize } = self {
             let rgb = std::mem::take(image).into_rgb(limits)?;
             *self = FrameInput::Ready(preprocess(&rgb, *size, normalize));
         }
@@ -120,7 +121,7 @@ impl FrameInput {
     pub fn ready(&self) -> Option<&Preprocessed> {
         match self {
             FrameInput::Ready(p) => Some(p),
-            FrameInput::Encoded { .. } => None,
+            FrameInput::Sent { .. } => None,
         }
     }
 }
@@ -351,7 +352,7 @@ mod frame_input_tests {
     }
 
     fn input(image: FrameImage) -> FrameInput {
-        FrameInput::Encoded {
+        FrameInput::Sent {
             image,
             limits: ImageLimits { max_bytes: 1 << 20, max_side: 256, max_pixels: 256 * 256 },
             size: 16,

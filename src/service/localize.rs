@@ -116,7 +116,7 @@ impl App {
     ) -> Result<(Localization, Arc<Tokens>), ServiceError> {
         let frames_used = history.len() + 1;
         let plan = crate::engine::preprocess::Geometry::new(record.width, record.height, self.spec.floorplan_size);
-        let frame = FrameInput::Encoded {
+        let frame = FrameInput::Sent {
             image,
             limits: self.limits.frame,
             size: self.spec.image_size,
