@@ -118,6 +118,57 @@ impl FromStr for CpuList {
     }
 }
 
+/// `--network-cpus`: where the threads that answer requests run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum NetworkCpus {
+    /// The default: on a host of two CPUs or more, the first eighth of
+    /// them (one at least) shared with the model ([`auto_network`]);
+    /// otherwise anywhere.
+    Auto,
+    /// Anywhere, as the model: nothing pinned.
+    All,
+    /// These CPUs.
+    List(CpuList),
+}
+
+impl FromStr for NetworkCpus {
+    type Err = String;
+
+    /// `auto`, `all`, or a CPU list (`0`, `0-1`).
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "auto" => Ok(NetworkCpus::Auto),
+            "all" => Ok(NetworkCpus::All),
+            list => list.parse().map(NetworkCpus::List).map_err(|e| format!("{e}; or `auto`, or `all`")),
+        }
+    }
+}
+
+impl fmt::Display for NetworkCpus {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            NetworkCpus::Auto => f.write_str("auto"),
+            NetworkCpus::All => f.write_str("all"),
+            NetworkCpus::List(l) => l.fmt(f),
+        }
+    }
+}
+
+/// The network's CPUs that `--network-cpus auto` picks among `allowed`
+/// (the CPUs this process may run on), given the parallelism the process
+/// may use (`available_parallelism`, which counts a cgroup CPU quota): the
+/// first eighth of them, one at least, to share with the model, so that
+/// under a refusal storm the workers on the other CPUs run undisturbed
+/// (`--network-cpus`). None, nothing pinned, on one CPU, and where a quota
+/// allows fewer CPUs than the mask holds (a container on a large host):
+/// there one worker per CPU of the mask would be too many.
+pub fn auto_network(allowed: &CpuList, parallelism: usize) -> Option<CpuList> {
+    if allowed.len() < 2 || parallelism != allowed.len() {
+        return None;
+    }
+    Some(CpuList(allowed.cpus()[..allowed.len().div_ceil(8)].to_vec()))
+}
+
 /// Where the server's threads run: the model's CPUs and the network's.
 /// They overlap only when both are given (`--network-cpus`); a worker on a
 /// shared CPU stands aside while the server sheds load.
@@ -298,6 +349,25 @@ mod tests {
         assert!(none_own.contains("give the model one of its own"), "{none_own}");
         let none_own = CpuLayout::split(&allowed, None, Some(&list("0-1"))).unwrap_err();
         assert!(none_own.contains("give the model one of its own"), "{none_own}");
+    }
+
+    #[test]
+    fn auto_shares_the_first_eighth_of_the_cpus_with_the_network() {
+        assert_eq!(auto_network(&list("0-1"), 2), Some(list("0")));
+        assert_eq!(auto_network(&list("0-7"), 8), Some(list("0")));
+        assert_eq!(auto_network(&list("0-15"), 16), Some(list("0-1")));
+        assert_eq!(auto_network(&list("4-6,9"), 4), Some(list("4")), "the first of the CPUs allowed");
+        assert_eq!(auto_network(&list("3"), 1), None, "one CPU: nothing to share");
+        assert_eq!(auto_network(&list("0-63"), 2), None, "a quota of 2 CPUs in a mask of 64: unpinned");
+        let layout = CpuLayout::split(&list("0-1"), None, auto_network(&list("0-1"), 2).as_ref()).unwrap();
+        assert_eq!(layout.worker_cpu(0), (list("1"), false));
+        assert_eq!(layout.worker_cpu(1), (list("0-1"), true));
+        assert_eq!("auto".parse::<NetworkCpus>(), Ok(NetworkCpus::Auto));
+        assert_eq!("all".parse::<NetworkCpus>(), Ok(NetworkCpus::All));
+        assert_eq!("0-1".parse::<NetworkCpus>(), Ok(NetworkCpus::List(list("0-1"))));
+        let bad = "x".parse::<NetworkCpus>().unwrap_err();
+        assert!(bad.contains("`x` is not a CPU number") && bad.contains("or `auto`, or `all`"), "{bad}");
+        assert_eq!(NetworkCpus::List(list("0,2-3")).to_string(), "0,2-3");
     }
 
     #[cfg(target_os = "linux")]

@@ -69,18 +69,23 @@ pub struct Config {
     #[arg(long, env = "FLOORLOC_INFERENCE_CPUS")]
     pub inference_cpus: Option<crate::affinity::CpuList>,
 
-    /// CPUs for the threads that answer requests (Linux; alone, the model
-    /// keeps every CPU). They may overlap the model's: an inference worker
-    /// on a CPU the network threads share runs frames as the others do,
-    /// and stands aside while the server sheds load (`--shed-ms`), so that
-    /// under a storm of requests it refuses only the workers with a CPU of
-    /// their own take frames. Measured with `0` on 2 cores, the load
+    /// CPUs for the threads that answer requests (Linux), as a list, or
+    /// `auto` (the default), or `all`. They may overlap the model's, which
+    /// keeps every CPU: an inference worker on a CPU the network threads
+    /// share runs frames as the others do, and stands aside while the
+    /// server sheds load (`--shed-ms`), so that under a storm of requests
+    /// it refuses only the workers with a CPU of their own take frames.
+    /// `auto`: the first eighth of the CPUs this process may use, one at
+    /// least (CPU 0 of 2), where it may use two or more and no CPU quota
+    /// allows fewer than its mask holds; otherwise nothing pinned. `all`:
+    /// nothing pinned. With `--inference-cpus`, `auto` and `all` give the
+    /// network the other CPUs. Measured with `0` on 2 cores, the load
     /// generator on CPU 0 too (docs/performance.md, twenty-third round):
     /// a closed loop of 4 streams got 271-338 frames/s (unpinned in the
     /// same runs: 277-293), and at 10x that rate the accepted frames' p99
     /// was 1.00-1.28x the unloaded p99 (unpinned 1.87-3.81x).
-    #[arg(long, env = "FLOORLOC_NETWORK_CPUS")]
-    pub network_cpus: Option<crate::affinity::CpuList>,
+    #[arg(long, env = "FLOORLOC_NETWORK_CPUS", default_value = "auto")]
+    pub network_cpus: crate::affinity::NetworkCpus,
 
     /// Threads of one pool for the model's larger matrix products, shared
     /// by all workers; 1 (the default) runs every stage on its worker's own
@@ -327,15 +332,23 @@ impl Config {
         })
     }
 
-    /// Where the server's threads run, when `--inference-cpus` or
-    /// `--network-cpus` say.
+    /// Where the server's threads run (`--inference-cpus`,
+    /// `--network-cpus`); None: nothing pinned.
     pub fn cpu_layout(&self) -> Result<Option<crate::affinity::CpuLayout>, ConfigError> {
-        if self.inference_cpus.is_none() && self.network_cpus.is_none() {
-            return Ok(None);
-        }
-        crate::affinity::CpuLayout::for_this_process(self.inference_cpus.as_ref(), self.network_cpus.as_ref())
-            .map(Some)
-            .map_err(ConfigError)
+        use crate::affinity::{auto_network, CpuLayout, NetworkCpus};
+        let network = match (&self.inference_cpus, &self.network_cpus) {
+            (_, NetworkCpus::List(list)) => Some(list.clone()),
+            (Some(_), _) => None,
+            (None, NetworkCpus::All) => return Ok(None),
+            (None, NetworkCpus::Auto) => {
+                let Ok(allowed) = crate::affinity::allowed() else { return Ok(None) };
+                match auto_network(&allowed, cores()) {
+                    Some(network) => Some(network),
+                    None => return Ok(None),
+                }
+            }
+        };
+        CpuLayout::for_this_process(self.inference_cpus.as_ref(), network.as_ref()).map(Some).map_err(ConfigError)
     }
 
     pub fn floorplan_limits(&self) -> ImageLimits {
@@ -418,7 +431,12 @@ mod tests {
     fn inference_cpus_set_the_default_worker_count_and_split_the_cpus() {
         let allowed = crate::affinity::allowed().unwrap();
         let mut c = Config::for_paths("m", "d");
-        assert_eq!(c.cpu_layout().unwrap(), None, "unpinned by default");
+        let auto = crate::affinity::auto_network(&allowed, cores());
+        assert_eq!(c.network_cpus, crate::affinity::NetworkCpus::Auto);
+        assert_eq!(c.cpu_layout().unwrap().map(|l| (l.inference, l.network)), auto.map(|n| (allowed.clone(), n)));
+        assert_eq!(c.workers(), cores());
+        c.network_cpus = crate::affinity::NetworkCpus::All;
+        assert_eq!(c.cpu_layout().unwrap(), None, "`all`: nothing pinned");
         assert_eq!(c.workers(), cores());
         c.inference_cpus = Some(allowed.clone());
         assert!(c.cpu_layout().unwrap_err().to_string().contains("takes every CPU"));
@@ -431,8 +449,11 @@ mod tests {
             c.workers = Some(3);
             assert_eq!(c.workers(), 3, "an explicit count wins");
             c.workers = None;
+            c.network_cpus = crate::affinity::NetworkCpus::Auto;
+            let layout = c.cpu_layout().unwrap().unwrap();
+            assert_eq!(layout.network, allowed.without(&last), "with --inference-cpus, auto gives the network the rest");
             c.inference_cpus = None;
-            c.network_cpus = Some(allowed.nth_wrapping(0));
+            c.network_cpus = crate::affinity::NetworkCpus::List(allowed.nth_wrapping(0));
             let layout = c.cpu_layout().unwrap().unwrap();
             assert_eq!((layout.inference.clone(), layout.network), (allowed.clone(), allowed.nth_wrapping(0)));
             assert_eq!(c.workers(), allowed.len(), "the model keeps every CPU, the network's too");

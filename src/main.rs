@@ -25,8 +25,9 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    // With --inference-cpus or --network-cpus the runtime's threads
-    // (workers and blocking pool) keep to the network's CPUs.
+    // Where the CPU layout pins them (`--network-cpus auto`, the default,
+    // on two CPUs or more; --inference-cpus; --network-cpus LIST) the
+    // runtime's threads (workers and blocking pool) keep to the network's CPUs.
     let mut builder = tokio::runtime::Builder::new_multi_thread();
     if let Command::Serve(config) = &cli.command {
         match config.cpu_layout() {

@@ -426,7 +426,7 @@ async fn while_shedding_a_worker_on_a_network_cpu_stands_aside() {
     let dir = tempfile::tempdir().unwrap();
     let (engine, gate) = FakeEngine::new();
     let mut config = data_config("unused".into(), dir.path());
-    config.network_cpus = Some(network.clone());
+    config.network_cpus = floorloc::affinity::NetworkCpus::List(network.clone());
     config.workers = Some(2); // one on a CPU of its own, one on the network's
     config.queue_capacity = 1;
     let hold = Duration::from_millis(5000);

@@ -171,15 +171,19 @@ def model_from_bundle(bundle: Path) -> SLoFT:
         if missing:
             raise ValueError(f"{name}.onnx holds no value for {missing}")
         check_against_onnx(module.eval(), bundle / f"{name}.onnx", torch.randn(1, 3, size, size, generator=g))
+    model.aggregator = make_aggregator(cfg)
+    model.aggregator.load_state_dict(aggregator_state(bundle, manifest))
+    return model.eval()
+
+
+def aggregator_state(bundle: Path, manifest: dict) -> dict:
+    """The sequence aggregator's state dict from a bundle's kept weights
+    (the full `weights.pt`, or `aggregator.pt` beside a bundle without one)."""
     if "weights" in manifest:
         state = torch.load(bundle / manifest["weights"]["file"], map_location="cpu", weights_only=False)["model"]
-        agg = {k[len("aggregator."):]: v for k, v in state.items() if k.startswith("aggregator.")}
-    else:
-        agg = torch.load(bundle / manifest["aggregator_weights"]["file"], map_location="cpu",
-                         weights_only=False)["aggregator"]
-    model.aggregator = make_aggregator(cfg)
-    model.aggregator.load_state_dict(agg)
-    return model.eval()
+        return {k[len("aggregator."):]: v for k, v in state.items() if k.startswith("aggregator.")}
+    return torch.load(bundle / manifest["aggregator_weights"]["file"], map_location="cpu",
+                      weights_only=False)["aggregator"]
 
 
 def grown_view_attn(cfg, bundle_cfg):

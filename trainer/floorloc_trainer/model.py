@@ -933,8 +933,10 @@ class PooledAggregator(nn.Module):
         self.ln_q = nn.LayerNorm(c)
         self.ln_m = nn.LayerNorm(c)
         self.attn = Attention(c, cfg.aggregator_heads, cfg.dropout, zero_out=True)
-        self.ln2 = nn.LayerNorm(c)
-        self.mlp = Mlp(c, cfg.aggregator_mlp_ratio, cfg.dropout, zero_out=True)
+        # aggregator_mlp_ratio 0: no MLP after the read (half the stage's
+        # cost in tract, for the last frame's 256 tokens)
+        self.ln2 = nn.LayerNorm(c) if cfg.aggregator_mlp_ratio > 0 else None
+        self.mlp = Mlp(c, cfg.aggregator_mlp_ratio, cfg.dropout, zero_out=True) if self.ln2 is not None else None
         self.drop = nn.Dropout(cfg.dropout)
         nn.init.normal_(self.slot, std=0.02)
 
@@ -948,14 +950,18 @@ class PooledAggregator(nn.Module):
         memory = self.ln_m(summ.reshape(b, m * s, c))
         last = frames[:, -1]
         x = last + self.drop(self.attn(self.ln_q(last), memory, cap=self.max_frames * s))
+        if self.mlp is None:
+            return x
         return x + self.drop(self.mlp(self.ln2(x)))
 
     @torch.no_grad()
     def fold_norms(self) -> None:
         """For export, as SelfBlock.fold_norms: each LayerNorm's scale and
         shift moved into the linear layers it feeds."""
-        fold_layer_norms(self, (("ln_q", (self.attn.q,)), ("ln_m", (self.attn.k, self.attn.v)),
-                                ("ln2", (self.mlp.fc1,))))
+        pairs = [("ln_q", (self.attn.q,)), ("ln_m", (self.attn.k, self.attn.v))]
+        if self.mlp is not None:
+            pairs.append(("ln2", (self.mlp.fc1,)))
+        fold_layer_norms(self, pairs)
 
 
 def make_aggregator(cfg: ModelConfig) -> nn.Module:

@@ -37,7 +37,7 @@ import torch
 from .data import frames_to_tensor
 from .evaluate import run as evaluate_run
 from .export import check_onnxruntime, export_stage, sha256
-from .from_bundle import OrtStage, bundle_config, fusion_from_onnx
+from .from_bundle import OrtStage, aggregator_state, bundle_config, fusion_from_onnx
 from .losses import focal_heatmap_loss, gaussian_target, heatmap_cross_entropy, von_mises_nll
 from .model import count_params, fold_all_norms, make_aggregator
 from .train import cached, load_or_build_pool, lr_at
@@ -112,6 +112,21 @@ def quick_val(agg, fusion, plans, frames, pool) -> dict:
     return res
 
 
+def start_from_bundle(agg, bundle: Path) -> None:
+    """agg starts from the bundle's own aggregator: every weight the two
+    share by name and shape (a new aggregator without an MLP keeps the
+    pooling and the read, and starts as the old one with its MLP's output
+    dropped); a weight of the new one that the old lacks keeps its fresh
+    value."""
+    _, manifest = bundle_config(bundle)
+    old = aggregator_state(bundle, manifest)
+    own = agg.state_dict()
+    shared = {k: v for k, v in old.items() if k in own and own[k].shape == v.shape}
+    if not shared:
+        raise ValueError(f"{bundle}'s aggregator shares no weight with a {type(agg).__name__}")
+    agg.load_state_dict(shared, strict=False)
+
+
 def train(args, cfg, fusion, stages):
     """Returns the trained aggregator (eval mode), its configuration and the run's meta."""
     from tqdm import tqdm
@@ -130,8 +145,12 @@ def train(args, cfg, fusion, stages):
 
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    new_cfg = replace(cfg, aggregator_kind=args.kind, aggregator_summaries=args.summaries)
+    mlp_ratio = cfg.aggregator_mlp_ratio if args.mlp_ratio is None else args.mlp_ratio
+    new_cfg = replace(cfg, aggregator_kind=args.kind, aggregator_summaries=args.summaries,
+                      aggregator_mlp_ratio=mlp_ratio)
     agg = make_aggregator(new_cfg)
+    if args.init_from_bundle:
+        start_from_bundle(agg, Path(args.bundle))
     opt = torch.optim.AdamW(agg.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     f_n, w_n, t_n = frames.shape[:3]
     history = []
@@ -162,7 +181,9 @@ def train(args, cfg, fusion, stages):
             history.append(rec)
             tqdm.write(f"step {done}: val {rec['val']} ({rec['minutes']} min)")
     agg.eval()
-    meta = {"kind": args.kind, "summaries": args.summaries, "steps": args.steps, "batch": args.batch,
+    meta = {"kind": args.kind, "summaries": args.summaries, "mlp_ratio": mlp_ratio,
+            "init": "the bundle's aggregator" if args.init_from_bundle else "fresh",
+            "steps": args.steps, "batch": args.batch,
             "lr": args.lr, "seed": args.seed, "train_floors": args.floors, "walks_per_floor": args.walks,
             "params": count_params(agg), "train_minutes": round((time.time() - t1) / 60, 1),
             "data_minutes": round(data_minutes, 1), "threads": torch.get_num_threads(),
@@ -286,6 +307,10 @@ def main(argv=None):
     ap.add_argument("--version", required=True)
     ap.add_argument("--kind", default="pooled", choices=["pooled", "attention"])
     ap.add_argument("--summaries", type=int, default=4)
+    ap.add_argument("--mlp-ratio", type=float, default=None,
+                    help="the MLP after the read, its width over dim (0: none); default the bundle's")
+    ap.add_argument("--init-from-bundle", action="store_true",
+                    help="start from the bundle's aggregator (the weights both share) rather than fresh")
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-3)
