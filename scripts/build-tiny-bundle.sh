@@ -16,9 +16,11 @@
 # trained again with a 16-channel position head against that bundle's frozen
 # encoders (retrain_fusion --config tiny-pooled-h16, H16_STEPS; 34.1 minutes
 # there), exported as 0.9.1, and its yaw read off its yaw bins (retrain_fusion
-# --config tiny-yaw-readout --train fresh, READOUT_STEPS; 2.3-4.0 minutes) as the
-# shipped 0.10.0; trainer/README.md, "More floors", "A lighter position head"
-# and "Reading the yaw off its bins".
+# --config tiny-yaw-readout --train fresh, READOUT_STEPS; 2.3-4.0 minutes) as
+# 0.10.0, whose sequence aggregator is last trained again without its MLP
+# (retrain_aggregator --mlp-ratio 0, NOMLP_STEPS) as the shipped 0.11.0;
+# trainer/README.md, "More floors", "A lighter position head", "Reading the
+# yaw off its bins" and "An aggregator without its MLP".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
@@ -85,4 +87,12 @@ $PY -m floorloc_trainer.evaluate --config tiny-yaw-readout --checkpoint "$READOU
 rm -rf ../models/sloft-tiny
 $PY -m floorloc_trainer.export --config tiny-yaw-readout --checkpoint "$READOUT_RUN/last.pt" \
   --evaluation "$READOUT_RUN/eval.json" --fixtures --keep-weights --version "${VERSION:-0.10.0}" --out ../models/sloft-tiny
+# 0.11.0: 0.10.0 with a sequence aggregator without its MLP (tiny-light-aggregator: half the
+# stage's cost in tract), started from 0.10.0's aggregator and trained on against the frozen
+# stages on the third round's pool of NOMLP_FLOORS x NOMLP_WALKS (1,200 steps: 6.2 minutes on
+# the AMD EPYC host, after 13.8 minutes encoding the pool; trainer/README.md, "An aggregator
+# without its MLP")
+$PY -m floorloc_trainer.retrain_aggregator --bundle ../models/sloft-tiny --out ../models/sloft-tiny \
+  --version "${AGG_VERSION:-0.11.0}" --mlp-ratio 0 --init-from-bundle --floors "${NOMLP_FLOORS:-6400}" \
+  --walks "${NOMLP_WALKS:-1}" --steps "${NOMLP_STEPS:-1200}" --warmup 50 --lr 5e-4 --seed 0 --threads "$THREADS" --val-every 300
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo

@@ -117,9 +117,9 @@ pub struct Config {
     /// Test-time plan rotation: localize every frame against the floorplan
     /// turned by 2 (0 and 180 deg) or 4 (every quarter) turns and combine
     /// the answers, brought back to the plan's own frame (engine/turns.rs).
-    /// On the tiny bundle 0.10.0's test floors (README, "Test-time
-    /// rotation") 4 turns found 2.3-2.4 points more frames within 1 m and
-    /// cut the median error by 12-17 %, for N fusion stages a frame (the
+    /// On the tiny bundle's test floors (0.11.0; README, "Test-time
+    /// rotation") 4 turns found 2.4-2.9 points more frames within 1 m and
+    /// cut the median error by 16-17 %, for N fusion stages a frame (the
     /// stage 2.5-2.7 ms alone, 5.7-6.0 with 2 turns, 9.9-11.6 with 4 on the
     /// AMD EPYC host), N floorplan encodes a PutFloorplan and about 2.5x /
     /// 5x the bytes counted per cached floorplan (against --cache-mib).

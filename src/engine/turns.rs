@@ -5,8 +5,8 @@
 //! The whole square input turns (its padding with it), so the plan's
 //! letterbox geometry is not needed.
 //!
-//! Measured on the tiny bundle 0.10.0's test floors (`python -m
-//! floorloc_trainer.evaluate --config tiny-yaw-readout --checkpoint
+//! Measured on the tiny bundle's test floors (`python -m
+//! floorloc_trainer.evaluate --config tiny-light-aggregator --checkpoint
 //! ../models/sloft-tiny/weights.pt --plan-turns 4`, which computes the
 //! same): README, "Test-time rotation". It costs N
 //! fusion stages a frame and N floorplan encodes a PutFloorplan, and a

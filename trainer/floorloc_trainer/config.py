@@ -242,6 +242,18 @@ def tiny_yaw_readout() -> ModelConfig:
     return replace(tiny_pooled_h16(), dir_refine=False, orientation_sharpen=2.0)
 
 
+def tiny_light_aggregator() -> ModelConfig:
+    """`tiny-yaw-readout` (0.10.0's stages) whose pooled sequence aggregator
+    has no MLP after its read (aggregator_mlp_ratio 0): the MLP over the
+    last frame's 256 tokens was half the stage's cost in tract, and 0.10.0
+    with its MLP's output dropped lost 1 point of sequence R@1m (within the
+    noise) before any retraining. Bundle 0.11.0 (`retrain_aggregator
+    --mlp-ratio 0 --init-from-bundle`); the other stages are 0.10.0's."""
+    from dataclasses import replace
+
+    return replace(tiny_yaw_readout(), aggregator_mlp_ratio=0.0)
+
+
 def tiny_plan256() -> ModelConfig:
     """`tiny-yaw-readout` (0.10.0's stages) with the floorplan at 256 pixels a
     side instead of 192 (a 64x64 token grid): 0.10.0 finds the right room on
@@ -301,7 +313,8 @@ def tiny_rooms(kind: str):
 
 
 CONFIGS = {"paper": paper, "tiny": tiny, "tiny-pooled": tiny_pooled, "tiny-pooled-h16": tiny_pooled_h16,
-           "tiny-yaw-readout": tiny_yaw_readout, "tiny-plan256": tiny_plan256,
+           "tiny-yaw-readout": tiny_yaw_readout, "tiny-light-aggregator": tiny_light_aggregator,
+           "tiny-plan256": tiny_plan256,
            "tiny-view-attn": tiny_view_attn, "tiny-heading": tiny_heading,
            "tiny-geo": tiny_geo, "tiny-geo-march": tiny_geo_march,
            "tiny-walls": tiny_walls, "tiny-yawctx": tiny_yaw_context,

@@ -225,8 +225,9 @@ def test_room_context_starts_as_the_plain_encoder():
     assert torch.allclose(spread(x), plain(x))
 
 
-def test_pooled_aggregator_folds_its_norms_exactly_and_reads_only_summaries_of_the_past():
-    cfg = replace(config.tiny(), aggregator_kind="pooled")
+@pytest.mark.parametrize("mlp_ratio", [2.0, 0.0])
+def test_pooled_aggregator_folds_its_norms_exactly_and_reads_only_summaries_of_the_past(mlp_ratio):
+    cfg = replace(config.tiny(), aggregator_kind="pooled", aggregator_mlp_ratio=mlp_ratio)
     agg = SLoFT(cfg).aggregator.eval()
     for p in agg.parameters():
         torch.nn.init.normal_(p, std=0.1)
@@ -243,3 +244,26 @@ def test_pooled_aggregator_folds_its_norms_exactly_and_reads_only_summaries_of_t
         assert (b - a).abs().max() < 1e-5
     assert (permuted - after[2]).abs().max() < 1e-5
     assert not any(isinstance(m, torch.nn.LayerNorm) and m.elementwise_affine for m in agg.modules())
+
+
+def test_an_aggregator_without_mlp_starts_from_a_bundles_as_that_one_with_its_mlp_dropped(tmp_path):
+    import json
+
+    from floorloc_trainer.retrain_aggregator import start_from_bundle
+
+    cfg = replace(config.tiny(), aggregator_kind="pooled")
+    old = SLoFT(cfg).aggregator.eval()
+    for p in old.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    torch.save({"aggregator": old.state_dict()}, tmp_path / "aggregator.pt")
+    (tmp_path / "manifest.json").write_text(json.dumps(
+        {"config": cfg.to_dict(), "aggregator_weights": {"file": "aggregator.pt"}}))
+    new = SLoFT(replace(cfg, aggregator_mlp_ratio=0.0)).aggregator.eval()
+    assert new.mlp is None and count_params(new) < count_params(old)
+    start_from_bundle(new, tmp_path)
+    torch.nn.init.zeros_(old.mlp.fc2.weight)
+    torch.nn.init.zeros_(old.mlp.fc2.bias)
+    x = torch.randn(1, 5, cfg.image.tokens, cfg.dim)
+    with torch.no_grad():
+        assert (new(x) - old(x)).abs().max() < 1e-6
+        assert (new(x) - x[:, -1]).abs().max() > 1e-2, "the read moves the tokens"

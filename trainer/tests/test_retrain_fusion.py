@@ -51,8 +51,16 @@ def test_a_lighter_head_copies_what_fits_and_starts_the_rest_fresh():
     assert torch.allclose(ref[0], src(img, plan)[0])
 
 
-def test_the_whole_model_has_the_bundles_encoders_and_aggregator_and_the_new_fusion(tmp_path):
-    cfg = config.tiny_pooled_h16()
+def test_the_whole_model_has_the_bundles_encoders_and_aggregator_and_the_new_fusion(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from floorloc_trainer.from_bundle import bundle_config
+
+    # tiny-pooled-h16's fusion (a per-cell direction refinement the bundle's lacks)
+    # beside the bundle's encoders and aggregator (0.11.0's has no MLP)
+    shipped = bundle_config(BUNDLE)[0]
+    cfg = replace(config.tiny_pooled_h16(), aggregator_mlp_ratio=shipped.aggregator_mlp_ratio)
+    monkeypatch.setitem(config.CONFIGS, "tiny-pooled-h16", lambda: cfg)
     ref = model_from_bundle(BUNDLE)
     fusion, _ = fusion_like(ref.fusion, cfg, seed=1)
     model = whole_model(model_from_bundle(BUNDLE), cfg, fusion)
