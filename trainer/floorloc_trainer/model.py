@@ -945,8 +945,11 @@ class PooledAggregator(nn.Module):
         s = self.summaries
         # pooling weights over each frame's tokens: [b, m, s, k]
         w = softmax(self.pool(frames).transpose(2, 3), dim=-1)
-        summ = torch.matmul(w, frames) + self.slot  # [b, m, s, c]
-        summ = torch.cat([summ[:, :-1], summ[:, -1:] + self.target], dim=1)
+        # the last frame's marker added through a one-hot over the frames, not
+        # a slice and concat (which tract pushed up through the pooling
+        # product, copying six frames' tokens)
+        last_one = (torch.arange(m, device=frames.device) == m - 1).to(frames.dtype)[None, :, None, None]
+        summ = torch.matmul(w, frames) + self.slot + last_one * self.target  # [b, m, s, c]
         memory = self.ln_m(summ.reshape(b, m * s, c))
         last = frames[:, -1]
         x = last + self.drop(self.attn(self.ln_q(last), memory, cap=self.max_frames * s))

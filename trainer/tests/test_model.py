@@ -267,3 +267,22 @@ def test_an_aggregator_without_mlp_starts_from_a_bundles_as_that_one_with_its_ml
     with torch.no_grad():
         assert (new(x) - old(x)).abs().max() < 1e-6
         assert (new(x) - x[:, -1]).abs().max() > 1e-2, "the read moves the tokens"
+
+
+def test_the_last_frames_marker_goes_to_its_summaries_alone():
+    # the marker is added through a one-hot over the frames (for tract); the same as adding it to the last
+    from floorloc_trainer.model import softmax
+
+    cfg = replace(config.tiny(), aggregator_kind="pooled", aggregator_mlp_ratio=0.0)
+    agg = SLoFT(cfg).aggregator.eval()
+    for p in agg.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    for m in (1, 3, 7):
+        x = torch.randn(1, m, cfg.image.tokens, cfg.dim)
+        with torch.no_grad():
+            w = softmax(agg.pool(x).transpose(2, 3), dim=-1)
+            summ = torch.matmul(w, x) + agg.slot
+            summ = torch.cat([summ[:, :-1], summ[:, -1:] + agg.target], dim=1)
+            memory = agg.ln_m(summ.reshape(1, m * agg.summaries, cfg.dim))
+            want = x[:, -1] + agg.attn(agg.ln_q(x[:, -1]), memory)
+            assert torch.equal(agg(x), want), m
