@@ -18,8 +18,8 @@
 # there), exported as 0.9.1, and its yaw read off its yaw bins (retrain_fusion
 # --config tiny-yaw-readout --train fresh, READOUT_STEPS; 2.3-4.0 minutes) as
 # 0.10.0, whose sequence aggregator is last trained again without its MLP
-# (retrain_aggregator --mlp-ratio 0, NOMLP_STEPS) as the shipped 0.11.1 (0.11.0
-# was the same weights in an earlier exported form);
+# (retrain_aggregator --mlp-ratio 0, NOMLP_STEPS) as the shipped 0.12.0 (0.11.0
+# and 0.11.1 were the same weights in earlier exported forms);
 # trainer/README.md, "More floors", "A lighter position head", "Reading the
 # yaw off its bins" and "An aggregator without its MLP".
 set -euo pipefail
@@ -94,6 +94,6 @@ $PY -m floorloc_trainer.export --config tiny-yaw-readout --checkpoint "$READOUT_
 # the AMD EPYC host, after 13.8 minutes encoding the pool; trainer/README.md, "An aggregator
 # without its MLP")
 $PY -m floorloc_trainer.retrain_aggregator --bundle ../models/sloft-tiny --out ../models/sloft-tiny \
-  --version "${AGG_VERSION:-0.11.1}" --mlp-ratio 0 --init-from-bundle --floors "${NOMLP_FLOORS:-6400}" \
+  --version "${AGG_VERSION:-0.12.0}" --mlp-ratio 0 --init-from-bundle --floors "${NOMLP_FLOORS:-6400}" \
   --walks "${NOMLP_WALKS:-1}" --steps "${NOMLP_STEPS:-1200}" --warmup 50 --lr 5e-4 --seed 0 --threads "$THREADS" --val-every 300
 $PY -m floorloc_trainer.demo --fixtures ../models/sloft-tiny/fixtures --out ../examples/demo

@@ -1,5 +1,7 @@
-//! A SEQUENCE stream's memory: the image tokens (not the images) of its
-//! last frames, so each new frame costs one image encode.
+//! A SEQUENCE stream's memory: what the engine keeps of its last frames
+//! (`Engine::sequence_memory`: their image tokens, or their few summary
+//! tokens where the bundle has a `sequence_summaries` stage), not the
+//! images, so each new frame costs one image encode.
 
 use std::collections::VecDeque;
 use std::sync::Arc;

@@ -221,6 +221,49 @@ fn the_aggregator_takes_every_frame_count_up_to_its_maximum() {
     assert!(err.contains(&format!("expected {k} x {c}")), "{err}");
 }
 
+/// A SEQUENCE session keeps what `sequence_memory` makes of each frame (the
+/// shipped bundle: its summaries, the `sequence_summaries` stage, which must
+/// match PyTorch's), and aggregating a frame with the earlier frames'
+/// memories answers as aggregating the frames' tokens.
+#[test]
+fn a_session_keeps_each_frames_memory_and_aggregates_from_it() {
+    let fx = Fixtures::load();
+    let engine = engine();
+    let spec = engine.spec().clone();
+    let (k, c) = (spec.image_tokens, spec.dim);
+    let (shape, data) = fx.tensor("image_tokens");
+    let n = shape[0];
+    let tokens: Vec<Tokens> = (0..n).map(|i| Tokens::new(k, c, chunk(&data, i, n))).collect();
+    let memories: Vec<Tokens> = tokens.iter().map(|t| engine.sequence_memory(t).unwrap()).collect();
+    let tol = fx.tolerance();
+    if spec.sequence_summaries > 0 {
+        let s = spec.sequence_summaries;
+        let (want_shape, want) = fx.tensor("frame_summaries");
+        assert_eq!(want_shape, [n, s, c]);
+        for (i, m) in memories.iter().enumerate() {
+            assert_eq!((m.rows, m.dim), (s, c), "a frame's memory is its {s} summaries");
+            let d = max_abs_diff(m.data(), &chunk(&want, i, n));
+            assert!(d <= tol, "frame {i}: summaries max abs diff {d} over {tol}");
+        }
+        eprintln!("frame summaries: {s} x {c} a frame, {} bytes against {} for its tokens", s * c * 4, k * c * 4);
+    } else {
+        assert!(memories.iter().zip(&tokens).all(|(m, t)| m.data() == t.data()), "a frame's memory is its tokens");
+    }
+    let refs: Vec<&Tokens> = tokens.iter().collect();
+    for m in 1..=n.min(spec.max_frames) {
+        let history: Vec<&Tokens> = memories[..m - 1].iter().collect();
+        let session = engine.aggregate_sequence(&history, &tokens[m - 1], &memories[m - 1]).unwrap();
+        let whole = engine.aggregate(&refs[..m]).unwrap();
+        let d = max_abs_diff(session.data(), whole.data());
+        assert!(d < 1e-5, "{m} frames: the session's way differs by {d}");
+    }
+    if spec.sequence_summaries > 0 {
+        // a frame's tokens where its summaries belong are refused with the shape expected
+        let err = engine.aggregate_sequence(&[&tokens[0]], &tokens[1], &memories[1]).unwrap_err().to_string();
+        assert!(err.contains(&format!("expected {} x {c}", spec.sequence_summaries)), "{err}");
+    }
+}
+
 /// Each floorplan gets a fusion plan with its tokens folded in (engine::tract,
 /// `BakedFusion`): it answers as the shared plan does, for every fixture
 /// frame, and the floorplan's cached bytes count the folded plan.

@@ -758,13 +758,20 @@ pub(super) mod tests {
 
     /// A stage file typed with `shape`, and with the engine's direct kernels.
     pub(in crate::engine) fn stage(file: &str, shape: &[usize]) -> (TypedModel, TypedModel) {
+        stage_of(file, &[shape])
+    }
+
+    /// The same for a stage of several inputs, `shapes` in the file's order.
+    pub(in crate::engine) fn stage_of(file: &str, shapes: &[&[usize]]) -> (TypedModel, TypedModel) {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny").join(file);
-        let (mut model, stem) = match shape {
-            [1, 3, h, _] => crate::engine::stem::parse(&crate::engine::tract::onnx_loader(), &path, None, *h).unwrap(),
+        let (mut model, stem) = match shapes {
+            [[1, 3, h, _]] => crate::engine::stem::parse(&crate::engine::tract::onnx_loader(), &path, None, *h).unwrap(),
             _ => (crate::engine::tract::onnx_loader().model_for_path(&path).unwrap(), None),
         };
-        let shape: Vec<usize> = stem.map_or(shape.to_vec(), |s| s.shape().to_vec());
-        model.set_input_fact(0, f32::fact(&shape).into()).unwrap();
+        for (i, shape) in shapes.iter().enumerate() {
+            let shape: Vec<usize> = stem.map_or(shape.to_vec(), |s| s.shape().to_vec());
+            model.set_input_fact(i, f32::fact(&shape).into()).unwrap();
+        }
         let typed = model.into_typed().unwrap();
         let direct = super::super::direct_conv::rewritten(typed.clone()).unwrap();
         (typed, direct)
@@ -772,11 +779,14 @@ pub(super) mod tests {
 
     /// The largest difference between the two models' first outputs on noise.
     pub(in crate::engine) fn max_diff(a: TypedModel, b: TypedModel) -> f32 {
-        let fact = a.input_fact(0).unwrap().clone();
-        let shape: Vec<usize> = fact.shape.iter().map(|d| d.to_usize().unwrap()).collect();
-        let x = Tensor::from_shape(&shape, &noise(shape.iter().product(), 5)).unwrap();
-        let run =
-            |m: TypedModel| m.into_optimized().unwrap().into_runnable().unwrap().run(tvec![x.clone().into()]).unwrap();
+        let inputs: TVec<TValue> = (0..a.inputs.len())
+            .map(|i| {
+                let fact = a.input_fact(i).unwrap();
+                let shape: Vec<usize> = fact.shape.iter().map(|d| d.to_usize().unwrap()).collect();
+                Tensor::from_shape(&shape, &noise(shape.iter().product(), 5 + i as u64)).unwrap().into()
+            })
+            .collect();
+        let run = |m: TypedModel| m.into_optimized().unwrap().into_runnable().unwrap().run(inputs.clone()).unwrap();
         let (a, b) = (run(a), run(b));
         let (a, b) = (a[0].try_as_plain_ram().unwrap(), b[0].try_as_plain_ram().unwrap());
         worst_diff(a.as_slice::<f32>().unwrap(), b.as_slice::<f32>().unwrap())
@@ -787,16 +797,24 @@ pub(super) mod tests {
         if !available() {
             return;
         }
-        let (typed, direct) = stage("sequence_aggregator.onnx", &[1, 7, 256, 96]);
-        let count = |f: &dyn Fn(&TypedNode) -> bool| direct.nodes().iter().filter(|n| f(n)).count();
-        // the pooling scores, the query, key, value and output projections, the MLP's two layers
-        assert_eq!(count(&|n| n.op_is::<DirectMatMul>()), 7);
-        // no product with constant weights is left to tract (the four left multiply activations)
-        let weights = |n: &TypedNode| n.inputs.iter().any(|i| direct.outlet_fact(*i).unwrap().konst.is_some());
-        assert_eq!(count(&|n| n.op_is::<EinSum>() && weights(n)), 0);
-        assert_eq!(count(&|n| n.op_is::<EinSum>()), 4);
+        // the read: the localized frame's tokens over seven frames' four summaries each
+        let (typed, direct) = stage_of("sequence_aggregator.onnx", &[&[1, 256, 96], &[1, 7, 4, 96]]);
+        let count = |m: &TypedModel, f: &dyn Fn(&TypedNode) -> bool| m.nodes().iter().filter(|n| f(n)).count();
+        let weights =
+            |m: &TypedModel, n: &TypedNode| n.inputs.iter().any(|i| m.outlet_fact(*i).unwrap().konst.is_some());
+        // the query, key, value and output projections
+        assert_eq!(count(&direct, &|n| n.op_is::<DirectMatMul>()), 4);
+        // no product with constant weights is left to tract (the two left multiply activations)
+        assert_eq!(count(&direct, &|n| n.op_is::<EinSum>() && weights(&direct, n)), 0);
+        assert_eq!(count(&direct, &|n| n.op_is::<EinSum>()), 2);
         let worst = max_diff(typed, direct);
-        assert!(worst < 1e-5, "max diff {worst}");
+        assert!(worst < 1e-5, "read: max diff {worst}");
+        // a frame's summaries: the pooling scores, then the pooling itself
+        let (typed, direct) = stage("sequence_summaries.onnx", &[1, 256, 96]);
+        assert_eq!(count(&direct, &|n| n.op_is::<DirectMatMul>()), 1);
+        assert_eq!(count(&direct, &|n| n.op_is::<EinSum>() && weights(&direct, n)), 0);
+        let worst = max_diff(typed, direct);
+        assert!(worst < 1e-5, "summaries: max diff {worst}");
     }
 
     #[test]

@@ -600,7 +600,7 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
 mod tests {
     use super::*;
     use crate::engine::direct_conv::tests::{noise, worst_diff};
-    use crate::engine::direct_matmul::tests::{max_diff, stage};
+    use crate::engine::direct_matmul::tests::{max_diff, stage, stage_of};
     use tract_onnx::tract_core::ops::math;
 
     fn reference(op: RowOp, len: usize, x: &[f32]) -> Vec<f32> {
@@ -694,22 +694,25 @@ mod tests {
         if !available() {
             return;
         }
-        // seven frames and three (28 and 12 summaries to attend to)
+        let rows = |op: RowOp| move |n: &TypedNode| n.op_as::<DirectRows>().is_some_and(|d| d.op == op);
+        let plain = |n: &TypedNode| n.op_is::<LayerNorm>() || element_wise_is::<Exp>(n) || element_wise_is::<Recip>(n);
+        // the read over seven frames' summaries and three's (28 and 12 to attend to)
         for frames in [7, 3] {
-            let (typed, direct) = stage("sequence_aggregator.onnx", &[1, frames, 256, 96]);
+            let (typed, direct) = stage_of("sequence_aggregator.onnx", &[&[1, 256, 96], &[1, frames, 4, 96]]);
             let count = |f: &dyn Fn(&TypedNode) -> bool| direct.nodes().iter().filter(|n| f(n)).count();
-            let rows = |op: RowOp| move |n: &TypedNode| n.op_as::<DirectRows>().is_some_and(|d| d.op == op);
-            // the query's, the summaries' and the MLP's layer norms
-            assert_eq!(count(&rows(RowOp::LayerNorm { eps: 1e-5 })), 3);
-            // the pooling weights (tract splits them at the last frame) and the attention's
-            assert_eq!(count(&rows(RowOp::Softmax)), 3);
-            assert_eq!(
-                count(&|n| n.op_is::<LayerNorm>() || element_wise_is::<Exp>(n) || element_wise_is::<Recip>(n)),
-                0
-            );
+            // the query's and the summaries' layer norms, the attention's softmax
+            assert_eq!(count(&rows(RowOp::LayerNorm { eps: 1e-5 })), 2);
+            assert_eq!(count(&rows(RowOp::Softmax)), 1);
+            assert_eq!(count(&plain), 0);
             let worst = max_diff(typed, direct);
             assert!(worst < 1e-5, "{frames} frames: max diff {worst}");
         }
+        // a frame's summaries: the pooling weights' softmax
+        let (typed, direct) = stage("sequence_summaries.onnx", &[1, 256, 96]);
+        assert_eq!(direct.nodes().iter().filter(|n| rows(RowOp::Softmax)(n)).count(), 1);
+        assert_eq!(direct.nodes().iter().filter(|n| plain(n)).count(), 0);
+        let worst = max_diff(typed, direct);
+        assert!(worst < 1e-5, "summaries: max diff {worst}");
     }
 
     /// A softmax chain over `x` [4, 6] along `axis`, with `extra` a third

@@ -57,6 +57,11 @@ pub struct PreprocessManifest {
 #[derive(Debug, Clone, Deserialize)]
 pub struct SequenceManifest {
     pub max_frames: usize,
+    /// Summary tokens per frame, where the bundle has a `sequence_summaries`
+    /// stage: a session keeps each frame's summaries, and the aggregator
+    /// reads them beside the localized frame's tokens.
+    #[serde(default)]
+    pub summaries: Option<usize>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -82,6 +87,7 @@ pub struct Stages {
     pub floorplan_encoder: StageFile,
     pub image_encoder: StageFile,
     pub sequence_aggregator: Option<StageFile>,
+    pub sequence_summaries: Option<StageFile>,
     pub fusion: StageFile,
 }
 
@@ -118,6 +124,9 @@ pub struct ModelSpec {
     pub normalize: Normalize,
     /// 0 when the bundle has no sequence aggregator.
     pub max_frames: usize,
+    /// Summary tokens a session keeps per frame (the `sequence_summaries`
+    /// stage's); 0: it keeps the frame's image tokens.
+    pub sequence_summaries: usize,
     pub kappa_scale: f64,
     pub kappa_offset: f64,
 }
@@ -197,6 +206,19 @@ impl Manifest {
             (Some(_), Some(s)) if (1..=64).contains(&s.max_frames) => s.max_frames,
             (Some(_), _) => return Err(bad("sequence.max_frames must be 1..=64".into())),
         };
+        let summaries = self.sequence.as_ref().and_then(|s| s.summaries);
+        let sequence_summaries = match (&self.stages.sequence_summaries, summaries) {
+            (None, None) => 0,
+            (Some(_), Some(n)) if max_frames > 0 && (1..=self.image.tokens).contains(&n) => n,
+            (Some(_), Some(_)) if max_frames == 0 => {
+                return Err(bad("a sequence_summaries stage needs the sequence_aggregator it feeds".into()))
+            }
+            (Some(_), Some(n)) => {
+                return Err(bad(format!("sequence.summaries {n} must be 1..={} (image.tokens)", self.image.tokens)))
+            }
+            (Some(_), None) => return Err(bad("a sequence_summaries stage needs sequence.summaries".into())),
+            (None, Some(_)) => return Err(bad("sequence.summaries needs a sequence_summaries stage".into())),
+        };
         Ok(ModelSpec {
             id: format!("{}@{}", self.name, self.version),
             dim: self.dim,
@@ -209,6 +231,7 @@ impl Manifest {
             cell_center: self.heatmap.cell_center,
             normalize: Normalize { scale: p.scale, mean: p.mean, std: p.std, pad_value: p.pad_value },
             max_frames,
+            sequence_summaries,
             kappa_scale: self.kappa.scale,
             kappa_offset: self.kappa.offset,
         })
@@ -224,6 +247,9 @@ impl Manifest {
         ];
         if let Some(agg) = &s.sequence_aggregator {
             files.push(("sequence_aggregator", agg));
+        }
+        if let Some(summaries) = &s.sequence_summaries {
+            files.push(("sequence_summaries", summaries));
         }
         files.into_iter().map(|(n, f)| (n, dir.join(&f.file), f.sha256.to_lowercase())).collect()
     }
@@ -274,6 +300,36 @@ pub(crate) mod tests {
         let spec = m.spec(Path::new("b")).unwrap();
         assert!(!spec.has_aggregator());
         assert_eq!(m.stage_files(Path::new("b")).len(), 3);
+    }
+
+    #[test]
+    fn a_summaries_stage_comes_with_its_count_and_an_aggregator() {
+        let spec = |edit: &dyn Fn(&mut serde_json::Value)| {
+            let mut v: serde_json::Value = serde_json::from_str(EXAMPLE).unwrap();
+            edit(&mut v);
+            let m: Manifest = serde_json::from_value(v).unwrap();
+            m.spec(Path::new("b")).map(|s| (s.sequence_summaries, m.stage_files(Path::new("b")).len()))
+        };
+        assert_eq!(spec(&|_| {}).unwrap(), (0, 4), "absent: the session keeps the frames' tokens");
+        let stage = serde_json::json!({"file": "sequence_summaries.onnx", "sha256": "ab"});
+        let both = |v: &mut serde_json::Value| {
+            v["stages"]["sequence_summaries"] = stage.clone();
+            v["sequence"]["summaries"] = 4.into();
+        };
+        assert_eq!(spec(&both).unwrap(), (4, 5));
+        let err = |edit: &dyn Fn(&mut serde_json::Value)| spec(edit).unwrap_err().to_string();
+        assert!(err(&|v| v["stages"]["sequence_summaries"] = stage.clone()).contains("needs sequence.summaries"));
+        assert!(err(&|v| v["sequence"]["summaries"] = 4.into()).contains("needs a sequence_summaries stage"));
+        let too_many = err(&|v| {
+            both(v);
+            v["sequence"]["summaries"] = 300.into();
+        });
+        assert!(too_many.contains("sequence.summaries 300 must be 1..=256"), "{too_many}");
+        let alone = err(&|v| {
+            both(v);
+            v["stages"].as_object_mut().unwrap().remove("sequence_aggregator");
+        });
+        assert!(alone.contains("needs the sequence_aggregator"), "{alone}");
     }
 
     #[test]

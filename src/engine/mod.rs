@@ -149,6 +149,20 @@ pub trait Engine: Send + Sync + 'static {
     fn encode_images(&self, frames: &[&Preprocessed]) -> Result<Vec<Tokens>, EngineError>;
     /// `frames` oldest first; the last one is the frame being localized.
     fn aggregate(&self, frames: &[&Tokens]) -> Result<Tokens, EngineError>;
+    /// What a SEQUENCE stream keeps of a frame for the frames after it: its
+    /// image tokens (the default), or what a bundle with a
+    /// `sequence_summaries` stage makes of them (a few summary tokens).
+    fn sequence_memory(&self, tokens: &Tokens) -> Result<Tokens, EngineError> {
+        Ok(tokens.clone())
+    }
+    /// The frame being localized (`current`: its image tokens, and
+    /// `memory`: its [`Engine::sequence_memory`]) aggregated with the
+    /// memories of the frames before it (`history`, oldest first).
+    fn aggregate_sequence(&self, history: &[&Tokens], current: &Tokens, _memory: &Tokens) -> Result<Tokens, EngineError> {
+        let mut frames = history.to_vec();
+        frames.push(current);
+        self.aggregate(&frames)
+    }
     fn fuse(&self, pairs: &[(&Tokens, &Tokens)]) -> Result<Vec<FusionOutput>, EngineError>;
     /// Work done once per floorplan's tokens ahead of its frames, for tokens
     /// that did not come from `encode_floorplan` (read back from disk): the

@@ -4,7 +4,7 @@
 //! serves every worker thread.
 
 use std::io::Read;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
@@ -195,6 +195,13 @@ pub(crate) struct BakedFusion {
 }
 
 impl TractEngine {
+    fn aggregator(&self) -> Result<&Aggregator, EngineError> {
+        self.aggregator.as_ref().ok_or(EngineError::Stage {
+            stage: "sequence_aggregator",
+            reason: "this bundle has no sequence aggregator".into(),
+        })
+    }
+
     /// The floorplan stage alone: its tokens, without the folded fusion plan
     /// that `encode_floorplan` also builds (what the engine benchmark times
     /// against onnxruntime's run of the same file).
@@ -229,9 +236,10 @@ impl TractEngine {
         } else {
             None
         };
+        let summaries = stages.sequence_summaries.as_ref().map(|f| (file(f), spec.sequence_summaries));
         let aggregator = match &stages.sequence_aggregator {
             None => None,
-            Some(f) => Some(Aggregator::load(&file(f), spec.max_frames, ki, c)?),
+            Some(f) => Some(Aggregator::load(&file(f), summaries.as_ref(), spec.max_frames, ki, c)?),
         };
         static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
         let id = NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -511,9 +519,16 @@ const PER_COUNT_PLANS_MAX_BYTES: u64 = 64 << 20;
 /// knows the sizes). Those plans hold their own copies of the weights, so a
 /// large aggregator (the paper size: 38.6 MB, +175 MiB for seven plans and
 /// no faster, its matrix products being large anyway) keeps one symbolic plan.
+///
+/// With a `sequence_summaries` stage (bundle 0.12.0 on) a session keeps each
+/// frame's few summary tokens, made once when the frame comes, and the plan
+/// for m frames reads the localized frame's tokens and m frames' summaries:
+/// it no longer reads (or the session holds) six earlier frames' tokens.
 struct Aggregator {
     plans: AggregatorPlans,
     max_frames: usize,
+    /// The summaries stage and the summaries it makes of a frame.
+    summarizer: Option<(Stage, usize)>,
 }
 
 enum AggregatorPlans {
@@ -523,17 +538,45 @@ enum AggregatorPlans {
 }
 
 impl Aggregator {
-    fn load(path: &Path, max_frames: usize, ki: usize, c: usize) -> Result<Self, EngineError> {
-        Self::load_with(path, max_frames, ki, c, PER_COUNT_PLANS_MAX_BYTES)
+    fn load(
+        path: &Path,
+        summaries: Option<&(PathBuf, usize)>,
+        max_frames: usize,
+        ki: usize,
+        c: usize,
+    ) -> Result<Self, EngineError> {
+        Self::load_with(path, summaries, max_frames, ki, c, PER_COUNT_PLANS_MAX_BYTES)
     }
 
-    fn load_with(path: &Path, max_frames: usize, ki: usize, c: usize, per_count_max: u64) -> Result<Self, EngineError> {
+    fn load_with(
+        path: &Path,
+        summaries: Option<&(PathBuf, usize)>,
+        max_frames: usize,
+        ki: usize,
+        c: usize,
+        per_count_max: u64,
+    ) -> Result<Self, EngineError> {
         let name = "sequence_aggregator";
         let model = load_model(name, path)?;
         let size = std::fs::metadata(path).map_err(|e| EngineError::stage(name, e))?.len();
-        let build = |model, frames: TDim| {
-            let shape = tvec![1.to_dim(), frames, ki.to_dim(), c.to_dim()];
-            build_stage(name, model, &[("frame_tokens", shape)], &["image_tokens"])
+        let frame = || tvec![1.to_dim(), ki.to_dim(), c.to_dim()];
+        let build = |model, frames: TDim| match summaries {
+            None => {
+                let shape = tvec![1.to_dim(), frames, ki.to_dim(), c.to_dim()];
+                build_stage(name, model, &[("frame_tokens", shape)], &["image_tokens"])
+            }
+            Some((_, s)) => {
+                let summaries = tvec![1.to_dim(), frames, s.to_dim(), c.to_dim()];
+                build_stage(name, model, &[("frame_tokens", frame()), ("summaries", summaries)], &["image_tokens"])
+            }
+        };
+        let summarizer = match summaries {
+            None => None,
+            Some((path, s)) => {
+                let name = "sequence_summaries";
+                let stage = build_stage(name, load_model(name, path)?, &[("frame_tokens", frame())], &["summaries"])?;
+                Some((stage, *s))
+            }
         };
         let plans = if size.saturating_mul(max_frames as u64) <= per_count_max {
             AggregatorPlans::PerCount(
@@ -543,7 +586,7 @@ impl Aggregator {
             let frames = model.symbols.sym("M");
             AggregatorPlans::Symbolic(build(model, frames.into())?)
         };
-        Ok(Aggregator { plans, max_frames })
+        Ok(Aggregator { plans, max_frames, summarizer })
     }
 
     fn plan(&self, frames: usize) -> Result<&Stage, EngineError> {
@@ -559,18 +602,20 @@ impl Aggregator {
         })
     }
 
-    fn stages(&self) -> &[Stage] {
-        match &self.plans {
-            AggregatorPlans::PerCount(plans) => plans,
+    fn stages(&self) -> impl Iterator<Item = &Stage> {
+        let plans = match &self.plans {
+            AggregatorPlans::PerCount(plans) => plans.as_slice(),
             AggregatorPlans::Symbolic(plan) => std::slice::from_ref(plan),
-        }
+        };
+        plans.iter().chain(self.summarizer.iter().map(|(s, _)| s))
     }
 
-    fn stages_mut(&mut self) -> &mut [Stage] {
-        match &mut self.plans {
-            AggregatorPlans::PerCount(plans) => plans,
+    fn stages_mut(&mut self) -> impl Iterator<Item = &mut Stage> {
+        let plans = match &mut self.plans {
+            AggregatorPlans::PerCount(plans) => plans.as_mut_slice(),
             AggregatorPlans::Symbolic(plan) => std::slice::from_mut(plan),
-        }
+        };
+        plans.iter_mut().chain(self.summarizer.iter_mut().map(|(s, _)| s))
     }
 }
 
@@ -634,14 +679,18 @@ impl Engine for TractEngine {
     }
 
     fn aggregate(&self, frames: &[&Tokens]) -> Result<Tokens, EngineError> {
-        let stage = self
-            .aggregator
-            .as_ref()
-            .ok_or(EngineError::Stage {
-                stage: "sequence_aggregator",
-                reason: "this bundle has no sequence aggregator".into(),
-            })?
-            .plan(frames.len())?;
+        let agg = self.aggregator()?;
+        if agg.summarizer.is_some() {
+            agg.plan(frames.len())?; // the count's error before any work
+            // every frame's summaries first, as a session makes them one frame at a time
+            let memories = frames.iter().map(|f| self.sequence_memory(f)).collect::<Result<Vec<_>, _>>()?;
+            let ((current, _), (memory, history)) = frames
+                .split_last()
+                .zip(memories.split_last())
+                .ok_or(EngineError::Stage { stage: "sequence_aggregator", reason: "no frames".into() })?;
+            return self.aggregate_sequence(&history.iter().collect::<Vec<_>>(), current, memory);
+        }
+        let stage = agg.plan(frames.len())?;
         let (k, c) = (self.spec.image_tokens, self.spec.dim);
         let mut held = Vec::with_capacity(frames.len());
         for f in frames {
@@ -652,6 +701,36 @@ impl Engine for TractEngine {
         let mut input = Tensor::stack_tensors(0, &held).map_err(|e| EngineError::stage(stage.name, e))?;
         input.insert_axis(0).map_err(|e| EngineError::stage(stage.name, e))?;
         tokens(stage.name, "image_tokens", k, c, stage.run(tvec![input.into()])?)
+    }
+
+    fn sequence_memory(&self, frame: &Tokens) -> Result<Tokens, EngineError> {
+        let Some((stage, s)) = self.aggregator.as_ref().and_then(|a| a.summarizer.as_ref()) else {
+            return Ok(frame.clone());
+        };
+        let (k, c) = (self.spec.image_tokens, self.spec.dim);
+        expect_shape(stage.name, "image_tokens", frame, k, c)?;
+        tokens(stage.name, "summaries", *s, c, stage.run(tvec![frame.value()])?)
+    }
+
+    fn aggregate_sequence(&self, history: &[&Tokens], current: &Tokens, memory: &Tokens) -> Result<Tokens, EngineError> {
+        let agg = self.aggregator()?;
+        let Some((_, s)) = &agg.summarizer else {
+            let mut frames = history.to_vec();
+            frames.push(current);
+            return self.aggregate(&frames);
+        };
+        let stage = agg.plan(history.len() + 1)?;
+        let (k, c) = (self.spec.image_tokens, self.spec.dim);
+        expect_shape(stage.name, "the frame's image_tokens", current, k, c)?;
+        let mut held = Vec::with_capacity(history.len() + 1);
+        for m in history.iter().copied().chain([memory]) {
+            expect_shape(stage.name, "a frame's summaries", m, *s, c)?;
+            held.push(m.value());
+        }
+        // [frames, s, c] (a copy of a few rows a frame), then [1, frames, s, c]
+        let mut summaries = Tensor::stack_tensors(0, &held).map_err(|e| EngineError::stage(stage.name, e))?;
+        summaries.insert_axis(0).map_err(|e| EngineError::stage(stage.name, e))?;
+        tokens(stage.name, "image_tokens", k, c, stage.run(tvec![current.value(), summaries.into()])?)
     }
 
     fn prepare_floorplan(&self, tokens: &Tokens) {
@@ -695,9 +774,22 @@ mod tests {
     use super::*;
 
     fn run(agg: &Aggregator, frames: usize, ki: usize, c: usize) -> Vec<f32> {
-        let data: Vec<f32> = (0..frames * ki * c).map(|i| ((i * 7919) % 2003) as f32 / 1001.5 - 1.0).collect();
-        let input = tensor("sequence_aggregator", &[1, frames, ki, c], &data).unwrap();
-        floats("sequence_aggregator", &agg.plan(frames).unwrap().run(tvec![input]).unwrap()[0]).unwrap()
+        let data = |n: usize| -> Vec<f32> { (0..n).map(|i| ((i * 7919) % 2003) as f32 / 1001.5 - 1.0).collect() };
+        let inputs = match &agg.summarizer {
+            None => tvec![tensor("sequence_aggregator", &[1, frames, ki, c], &data(frames * ki * c)).unwrap()],
+            Some((_, s)) => tvec![
+                tensor("sequence_aggregator", &[1, ki, c], &data(ki * c)).unwrap(),
+                tensor("sequence_aggregator", &[1, frames, *s, c], &data(frames * s * c)).unwrap(),
+            ],
+        };
+        floats("sequence_aggregator", &agg.plan(frames).unwrap().run(inputs).unwrap()[0]).unwrap()
+    }
+
+    /// The shipped bundle's aggregator file and its summaries stage, if any.
+    fn shipped_aggregator(dir: &Path, spec: &ModelSpec) -> (PathBuf, Option<(PathBuf, usize)>) {
+        let summaries = (spec.sequence_summaries > 0)
+            .then(|| (dir.join("sequence_summaries.onnx"), spec.sequence_summaries));
+        (dir.join("sequence_aggregator.onnx"), summaries)
     }
 
     /// The per-count plans of a small aggregator and the one symbolic plan
@@ -706,10 +798,10 @@ mod tests {
     fn per_count_plans_equal_the_symbolic_plan() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny");
         let spec = Manifest::load(&dir).unwrap().spec(&dir).unwrap();
-        let path = dir.join("sequence_aggregator.onnx");
+        let (path, summaries) = shipped_aggregator(&dir, &spec);
         let (m, ki, c) = (spec.max_frames, spec.image_tokens, spec.dim);
-        let per_count = Aggregator::load_with(&path, m, ki, c, u64::MAX).unwrap();
-        let symbolic = Aggregator::load_with(&path, m, ki, c, 0).unwrap();
+        let per_count = Aggregator::load_with(&path, summaries.as_ref(), m, ki, c, u64::MAX).unwrap();
+        let symbolic = Aggregator::load_with(&path, summaries.as_ref(), m, ki, c, 0).unwrap();
         assert!(matches!(&per_count.plans, AggregatorPlans::PerCount(p) if p.len() == m));
         assert!(matches!(symbolic.plans, AggregatorPlans::Symbolic(_)));
         for frames in [1, 2, m] {
@@ -745,9 +837,11 @@ mod tests {
         assert_eq!(running.load(Ordering::Acquire), 0);
         // a stage of unknown size (a symbolic frame count) gets the pool
         let spec = Manifest::load(&dir).unwrap().spec(&dir).unwrap();
-        let path = dir.join("sequence_aggregator.onnx");
-        let symbolic = Aggregator::load_with(&path, spec.max_frames, spec.image_tokens, spec.dim, 0).unwrap();
-        assert!(symbolic.stages()[0].macs.is_none() && symbolic.stages()[0].wants_pool());
+        let (path, summaries) = shipped_aggregator(&dir, &spec);
+        let symbolic =
+            Aggregator::load_with(&path, summaries.as_ref(), spec.max_frames, spec.image_tokens, spec.dim, 0).unwrap();
+        let first = symbolic.stages().next().unwrap();
+        assert!(first.macs.is_none() && first.wants_pool());
     }
 
     /// The tiny bundle's floorplans are folded into their own fusion plans,

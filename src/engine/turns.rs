@@ -173,6 +173,14 @@ impl Engine for PlanTurns {
         self.inner.aggregate(frames)
     }
 
+    fn sequence_memory(&self, tokens: &Tokens) -> Result<Tokens, EngineError> {
+        self.inner.sequence_memory(tokens)
+    }
+
+    fn aggregate_sequence(&self, history: &[&Tokens], current: &Tokens, memory: &Tokens) -> Result<Tokens, EngineError> {
+        self.inner.aggregate_sequence(history, current, memory)
+    }
+
     fn prepare_floorplan(&self, tokens: &Tokens) {
         // tokens of another shape fail on their first frame, with the reason
         let _ = self.parts(tokens);

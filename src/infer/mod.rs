@@ -138,7 +138,9 @@ pub struct FrameJob {
 }
 
 pub struct FrameOutput {
-    /// This frame's image tokens, for a session's ring.
+    /// What a session's ring keeps of this frame: in SEQUENCE mode its
+    /// sequence memory (`Engine::sequence_memory`: its summaries, where the
+    /// bundle makes them), otherwise its image tokens.
     pub tokens: Arc<Tokens>,
     pub estimate: Estimate,
     pub times: StageTimes,

@@ -173,15 +173,19 @@ impl Worker {
 
         let t = Instant::now();
         let mut fused_inputs: Vec<Arc<Tokens>> = Vec::with_capacity(jobs.len());
+        // what a session keeps of each frame: its sequence memory in SEQUENCE mode
+        let mut kept: Vec<Arc<Tokens>> = Vec::with_capacity(jobs.len());
         let mut aggregated_any = false;
         for (job, own) in jobs.iter().zip(&tokens) {
             if job.aggregate {
-                let mut seq: Vec<&Tokens> = job.history.iter().map(|t| &**t).collect();
-                seq.push(own);
-                fused_inputs.push(Arc::new(engine.aggregate(&seq)?));
+                let memory = Arc::new(engine.sequence_memory(own)?);
+                let history: Vec<&Tokens> = job.history.iter().map(|t| &**t).collect();
+                fused_inputs.push(Arc::new(engine.aggregate_sequence(&history, own, &memory)?));
+                kept.push(memory);
                 aggregated_any = true;
             } else {
                 fused_inputs.push(own.clone());
+                kept.push(own.clone());
             }
         }
         let aggregate = if aggregated_any { t.elapsed() } else { Default::default() };
@@ -200,7 +204,7 @@ impl Worker {
         Ok(jobs
             .iter()
             .zip(heads)
-            .zip(tokens)
+            .zip(kept)
             .map(|((job, head), tokens)| {
                 let t = Instant::now();
                 let p = &job.post;

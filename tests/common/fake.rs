@@ -89,6 +89,7 @@ impl FakeEngine {
             cell_center: 0.5,
             normalize: Normalize { scale: 255.0, mean: [0.5; 3], std: [0.5; 3], pad_value: 0.0 },
             max_frames: 7,
+            sequence_summaries: 0,
             kappa_scale: 64.0,
             kappa_offset: 0.01,
         };

@@ -48,12 +48,70 @@ class ImageStage(nn.Module):
 
 
 class AggregatorStage(nn.Module):
-    def __init__(self, m: SLoFT):
+    """The aggregator over the frames' tokens (the attention aggregator's
+    stage, and the pooled one's before bundle 0.12.0)."""
+
+    def __init__(self, agg: nn.Module):
         super().__init__()
-        self.m = m.aggregator
+        self.m = agg
 
     def forward(self, frame_tokens):
         return self.m(frame_tokens)
+
+
+class SummariesStage(nn.Module):
+    """`sequence_summaries`: frames' tokens [N, Ki, C] -> their summaries
+    [N, S, C] (PooledAggregator.summarize), once per frame."""
+
+    def __init__(self, agg: nn.Module):
+        super().__init__()
+        self.m = agg
+
+    def forward(self, frame_tokens):
+        return self.m.summarize(frame_tokens[None])[0]
+
+
+class ReadStage(nn.Module):
+    """The pooled aggregator's `sequence_aggregator` stage: the localized
+    frame's tokens [1, Ki, C] and every frame's summaries [1, M, S, C]
+    (PooledAggregator.read)."""
+
+    def __init__(self, agg: nn.Module):
+        super().__init__()
+        self.m = agg
+
+    def forward(self, frame_tokens, summaries):
+        return self.m.read(frame_tokens, summaries)
+
+
+def aggregator_specs(agg: nn.Module, cfg) -> dict:
+    """The sequence stages of an aggregator, as stage_specs gives them: the
+    pooled aggregator's summaries and read (a session keeps each frame's
+    summaries, not its tokens), or the attention aggregator over the
+    frames' tokens."""
+    c, ki, m = cfg.dim, cfg.image.tokens, cfg.max_frames
+    frames = torch.export.Dim("frames", min=1, max=m)
+    if cfg.aggregator_kind != "pooled":
+        return {"sequence_aggregator": (AggregatorStage(agg), (torch.randn(1, 3, ki, c),), ["frame_tokens"],
+                                        ["image_tokens"], {"frame_tokens": {1: frames}})}
+    s = cfg.aggregator_summaries
+    batch = torch.export.Dim("batch", min=1, max=64)
+    return {
+        "sequence_summaries": (SummariesStage(agg), (torch.randn(2, ki, c),), ["frame_tokens"], ["summaries"],
+                               {"frame_tokens": {0: batch}}),
+        "sequence_aggregator": (ReadStage(agg), (torch.randn(1, ki, c), torch.randn(1, 3, s, c)),
+                                ["frame_tokens", "summaries"], ["image_tokens"],
+                                {"frame_tokens": None, "summaries": {1: frames}}),
+    }
+
+
+def aggregator_alt_args(cfg) -> dict:
+    """Other values of the sequence stages' symbolic dims (check_onnxruntime)."""
+    c, ki, m = cfg.dim, cfg.image.tokens, cfg.max_frames
+    if cfg.aggregator_kind != "pooled":
+        return {"sequence_aggregator": (torch.randn(1, m, ki, c),)}
+    return {"sequence_summaries": (torch.randn(1, ki, c),),
+            "sequence_aggregator": (torch.randn(1, ki, c), torch.randn(1, m, cfg.aggregator_summaries, c))}
 
 
 class FusionStage(nn.Module):
@@ -85,14 +143,12 @@ def stage_specs(model: SLoFT):
     cf = floorplan_width(cfg)
     kf, ki = cfg.floorplan.tokens, cfg.image.tokens
     batch = torch.export.Dim("batch", min=1, max=64)
-    frames = torch.export.Dim("frames", min=1, max=cfg.max_frames)
     return {
         "floorplan_encoder": (FloorplanStage(model), (torch.randn(1, 3, sf, sf),),
                               ["floorplan"], ["floorplan_tokens"], None),
         "image_encoder": (ImageStage(model), (torch.randn(2, 3, si, si),),
                           ["image"], ["image_tokens"], {"image": {0: batch}}),
-        "sequence_aggregator": (AggregatorStage(model), (torch.randn(1, 3, ki, c),),
-                                ["frame_tokens"], ["image_tokens"], {"frame_tokens": {1: frames}}),
+        **aggregator_specs(model.aggregator, cfg),
         "fusion": (FusionStage(model), (torch.randn(2, ki, c), torch.randn(2, kf, cf)),
                    ["image_tokens", "floorplan_tokens"], ["heatmap", "orientation", "kappa"],
                    {"image_tokens": {0: batch}, "floorplan_tokens": {0: batch}}),
@@ -134,7 +190,7 @@ def alt_args(name: str, model: SLoFT):
     return {
         "floorplan_encoder": None,
         "image_encoder": (torch.randn(1, 3, si, si),),
-        "sequence_aggregator": (torch.randn(1, cfg.max_frames, ki, c),),
+        **aggregator_alt_args(cfg),
         "fusion": (torch.randn(1, ki, c), torch.randn(1, kf, floorplan_width(cfg))),
     }[name]
 
@@ -168,7 +224,7 @@ def manifest_for(model: SLoFT, stages: dict, meta: dict, evaluation: dict | None
         "preprocess": {"color": "rgb", "scale": 255.0, "mean": list(cfg.mean), "std": list(cfg.std),
                        "resize": "bilinear", "keep_aspect": True, "placement": "top_left",
                        "pad_value": 0.0},
-        "sequence": {"max_frames": cfg.max_frames},
+        "sequence": sequence_entry(cfg),
         "kappa": {"activation": "sigmoid", "scale": cfg.kappa_scale, "offset": cfg.kappa_offset},
         "heatmap": {"size": cfg.floorplan.size, "cell_center": 0.5},
         "stages": stages,
@@ -179,6 +235,13 @@ def manifest_for(model: SLoFT, stages: dict, meta: dict, evaluation: dict | None
         "evaluation": evaluation,
         "fixtures": "fixtures/fixtures.json" if (stages and meta.get("fixtures")) else None,
     }
+
+
+def sequence_entry(cfg) -> dict:
+    """The manifest's `sequence`: `summaries` (per frame) where the bundle
+    has a `sequence_summaries` stage (docs/model-bundle.md)."""
+    return {"max_frames": cfg.max_frames} | (
+        {"summaries": cfg.aggregator_summaries} if cfg.aggregator_kind == "pooled" else {})
 
 
 def main(argv=None):

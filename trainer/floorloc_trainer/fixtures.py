@@ -72,6 +72,9 @@ def write_fixtures(model: SLoFT, out: Path, seed: int = 0, floor_seed: int | Non
     _save(tensors, "seq_heatmap", sh.numpy(), out)
     _save(tensors, "seq_orientation", so.numpy(), out)
     _save(tensors, "seq_kappa", sk.numpy(), out)
+    if model.cfg.aggregator_kind == "pooled":  # what the sequence_summaries stage gives each frame
+        with torch.no_grad():
+            _save(tensors, "frame_summaries", model.aggregator.summarize(it[None])[0].numpy(), out)
     for k, m in enumerate(frames_meta):
         m["expected"] = decode_pose(heat[k, 0].numpy(), orient[k].numpy(), geo)
     doc = {

@@ -941,17 +941,25 @@ class PooledAggregator(nn.Module):
         nn.init.normal_(self.slot, std=0.02)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        b, m, k, c = frames.shape
-        s = self.summaries
+        return self.read(frames[:, -1], self.summarize(frames))
+
+    def summarize(self, frames: torch.Tensor) -> torch.Tensor:
+        """Each frame's summary tokens [b, m, s, c] from its tokens [b, m, k, c]:
+        a frame's depend on that frame alone, so a session keeps them (the
+        exported `sequence_summaries` stage) instead of the frame's tokens."""
         # pooling weights over each frame's tokens: [b, m, s, k]
         w = softmax(self.pool(frames).transpose(2, 3), dim=-1)
+        return torch.matmul(w, frames) + self.slot
+
+    def read(self, last: torch.Tensor, summ: torch.Tensor) -> torch.Tensor:
+        """The localized frame's tokens [b, k, c] after reading every frame's
+        summaries [b, m, s, c] (its own last, oldest first)."""
+        b, m, s, c = summ.shape
         # the last frame's marker added through a one-hot over the frames, not
         # a slice and concat (which tract pushed up through the pooling
         # product, copying six frames' tokens)
-        last_one = (torch.arange(m, device=frames.device) == m - 1).to(frames.dtype)[None, :, None, None]
-        summ = torch.matmul(w, frames) + self.slot + last_one * self.target  # [b, m, s, c]
-        memory = self.ln_m(summ.reshape(b, m * s, c))
-        last = frames[:, -1]
+        last_one = (torch.arange(m, device=summ.device) == m - 1).to(summ.dtype)[None, :, None, None]
+        memory = self.ln_m((summ + last_one * self.target).reshape(b, m * s, c))
         x = last + self.drop(self.attn(self.ln_q(last), memory, cap=self.max_frames * s))
         if self.mlp is None:
             return x

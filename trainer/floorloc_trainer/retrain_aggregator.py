@@ -36,7 +36,7 @@ import torch
 
 from .data import frames_to_tensor
 from .evaluate import run as evaluate_run
-from .export import check_onnxruntime, export_stage, sha256
+from .export import aggregator_alt_args, aggregator_specs, check_onnxruntime, export_stage, sequence_entry, sha256
 from .from_bundle import OrtStage, aggregator_state, bundle_config, fusion_from_onnx
 from .losses import focal_heatmap_loss, gaussian_target, heatmap_cross_entropy, von_mises_nll
 from .model import count_params, fold_all_norms, make_aggregator
@@ -215,19 +215,13 @@ def write_sequence_fixtures(agg, fusion, fixtures: Path, cfg) -> dict:
     for name, v in (("aggregated_tokens", agg_tok), ("aggregated_by_count", by_count), ("seq_heatmap", sh),
                     ("seq_orientation", so), ("seq_kappa", sk)):
         _save(tensors, name, v.numpy(), fixtures)
+    tensors.pop("frame_summaries", None)
+    if cfg.aggregator_kind == "pooled":
+        _save(tensors, "frame_summaries", agg.summarize(it[None])[0].numpy(), fixtures)
     _, geo = preprocess(Image.open(fixtures / doc["floorplan"]["file"]), cfg.floorplan.size, cfg.mean, cfg.std)
     doc["sequence"]["expected"] = decode_pose(sh[0, 0].numpy(), so[0].numpy(), geo)
     (fixtures / "fixtures.json").write_text(json.dumps(doc, indent=2) + "\n")
     return doc
-
-
-class _AggregatorStage(torch.nn.Module):
-    def __init__(self, agg):
-        super().__init__()
-        self.m = agg
-
-    def forward(self, frame_tokens):
-        return self.m(frame_tokens)
 
 
 def keep_weights(bundle: Path, manifest: dict, agg, cfg, meta: dict) -> None:
@@ -257,21 +251,24 @@ def write_bundle(src: Path, out: Path, agg, new_cfg, meta: dict, evaluation: dic
     with tempfile.TemporaryDirectory() as tmp:
         stage_dir = Path(tmp) / "bundle"
         shutil.copytree(src, stage_dir)
-        folded = fold_all_norms(copy.deepcopy(agg))
-        c, ki = new_cfg.dim, new_cfg.image.tokens
-        frames = torch.export.Dim("frames", min=1, max=new_cfg.max_frames)
-        ex = (torch.randn(1, 3, ki, c),)
-        path = export_stage("sequence_aggregator", _AggregatorStage(folded), ex, ["frame_tokens"], ["image_tokens"],
-                            {"frame_tokens": {1: frames}}, stage_dir)
-        diff = check_onnxruntime(path, _AggregatorStage(agg), ex, ["frame_tokens"],
-                                 (torch.randn(1, new_cfg.max_frames, ki, c),))
-        doc = write_sequence_fixtures(agg, fusion, stage_dir / "fixtures", new_cfg)
         manifest = json.loads((stage_dir / "manifest.json").read_text())
+        for old in ("sequence_summaries", "sequence_aggregator"):
+            manifest["stages"].pop(old, None)
+            (stage_dir / f"{old}.onnx").unlink(missing_ok=True)
+        reference = aggregator_specs(agg, new_cfg)  # onnxruntime is checked against the aggregator as trained
+        alt = aggregator_alt_args(new_cfg)
+        diffs = {}
+        for name, (module, ex, inputs, outputs, dyn) in aggregator_specs(fold_all_norms(copy.deepcopy(agg)),
+                                                                         new_cfg).items():
+            path = export_stage(name, module, ex, inputs, outputs, dyn, stage_dir)
+            diffs[name] = check_onnxruntime(path, reference[name][0], ex, inputs, alt[name])
+            manifest["stages"][name] = {"file": path.name, "sha256": sha256(path), "inputs": inputs,
+                                        "outputs": outputs, "onnxruntime_max_abs_diff": diffs[name]}
+        doc = write_sequence_fixtures(agg, fusion, stage_dir / "fixtures", new_cfg)
         previous = manifest["version"]
         manifest["version"] = version
         manifest["config"] = new_cfg.to_dict()
-        st = manifest["stages"]["sequence_aggregator"]
-        st["sha256"], st["onnxruntime_max_abs_diff"] = sha256(path), diff
+        manifest["sequence"] = sequence_entry(new_cfg)
         manifest["params"]["sequence_aggregator"] = count_params(agg)
         manifest["training"]["aggregator"] = meta | {"previous_version": previous}
         manifest["evaluation"] = evaluation
@@ -280,7 +277,7 @@ def write_bundle(src: Path, out: Path, agg, new_cfg, meta: dict, evaluation: dic
         if out.exists():
             shutil.rmtree(out)
         shutil.copytree(stage_dir, out)
-    print(f"sequence_aggregator: onnxruntime max abs diff {diff}; sequence fixture expects {doc['sequence']['expected']}")
+    print(f"sequence stages: onnxruntime max abs diff {diffs}; sequence fixture expects {doc['sequence']['expected']}")
     print(f"wrote {out}")
     return manifest
 

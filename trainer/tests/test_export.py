@@ -64,22 +64,30 @@ def test_tiny_bundle_round_trip(tmp_path, name):
         assert np.abs(agg - ref).max() < 1e-4
 
 
-def test_pooled_aggregator_stage_round_trip(tmp_path):
-    """The pooled aggregator (bundle 0.6.0's) exported alone, in the form
-    the bundle holds (LayerNorms folded), against the model as trained, at
-    every frame count."""
+def test_pooled_aggregator_stages_round_trip(tmp_path):
+    """The pooled aggregator exported in the form the bundle holds (LayerNorms
+    folded): each frame's summaries (`sequence_summaries`, what a session
+    keeps), then the read of the last frame's tokens over them
+    (`sequence_aggregator`), against the model as trained, at every frame count."""
     torch.manual_seed(0)
-    model = SLoFT(config.get("tiny-pooled"))
+    model = SLoFT(config.get("tiny-light-aggregator"))
     for p in model.aggregator.parameters():
         torch.nn.init.normal_(p, std=0.05)
     model.eval()
-    module, ex, inputs, outputs, dyn = stage_specs(export_form(model))["sequence_aggregator"]
-    path = export_stage("sequence_aggregator", module, ex, inputs, outputs, dyn, tmp_path)
-    sess = ort.InferenceSession(str(path))
+    specs = stage_specs(export_form(model))
+    sessions = {}
+    for name in ("sequence_summaries", "sequence_aggregator"):
+        module, ex, inputs, outputs, dyn = specs[name]
+        sessions[name] = ort.InferenceSession(str(export_stage(name, module, ex, inputs, outputs, dyn, tmp_path)))
     cfg = model.cfg
+    s = cfg.aggregator_summaries
     for m in range(1, cfg.max_frames + 1):
         frames = np.random.default_rng(m).normal(size=(1, m, cfg.image.tokens, cfg.dim)).astype(np.float32)
-        (agg,) = sess.run(None, {"frame_tokens": frames})
+        # one frame at a time, as a session makes them
+        summ = np.stack([sessions["sequence_summaries"].run(None, {"frame_tokens": frames[:, i]})[0]
+                         for i in range(m)], axis=1)
+        assert summ.shape == (1, m, s, cfg.dim)
+        (agg,) = sessions["sequence_aggregator"].run(None, {"frame_tokens": frames[:, -1], "summaries": summ})
         with torch.no_grad():
             ref = model.aggregator(torch.from_numpy(frames)).numpy()
         assert np.abs(agg - ref).max() < 1e-4, m

@@ -28,6 +28,7 @@ impl Marked {
                 cell_center: 0.5,
                 normalize: Normalize { scale: 255.0, mean: [0.0; 3], std: [1.0; 3], pad_value: 0.0 },
                 max_frames: 7,
+                sequence_summaries: 0,
                 kappa_scale: 64.0,
                 kappa_offset: 0.01,
             },
