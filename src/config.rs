@@ -451,7 +451,11 @@ mod tests {
             c.workers = None;
             c.network_cpus = crate::affinity::NetworkCpus::Auto;
             let layout = c.cpu_layout().unwrap().unwrap();
-            assert_eq!(layout.network, allowed.without(&last), "with --inference-cpus, auto gives the network the rest");
+            assert_eq!(
+                layout.network,
+                allowed.without(&last),
+                "with --inference-cpus, auto gives the network the rest"
+            );
             c.inference_cpus = None;
             c.network_cpus = crate::affinity::NetworkCpus::List(allowed.nth_wrapping(0));
             let layout = c.cpu_layout().unwrap().unwrap();

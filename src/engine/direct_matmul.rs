@@ -765,7 +765,9 @@ pub(super) mod tests {
     pub(in crate::engine) fn stage_of(file: &str, shapes: &[&[usize]]) -> (TypedModel, TypedModel) {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sloft-tiny").join(file);
         let (mut model, stem) = match shapes {
-            [[1, 3, h, _]] => crate::engine::stem::parse(&crate::engine::tract::onnx_loader(), &path, None, *h).unwrap(),
+            [[1, 3, h, _]] => {
+                crate::engine::stem::parse(&crate::engine::tract::onnx_loader(), &path, None, *h).unwrap()
+            }
             _ => (crate::engine::tract::onnx_loader().model_for_path(&path).unwrap(), None),
         };
         for (i, shape) in shapes.iter().enumerate() {

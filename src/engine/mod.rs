@@ -158,7 +158,12 @@ pub trait Engine: Send + Sync + 'static {
     /// The frame being localized (`current`: its image tokens, and
     /// `memory`: its [`Engine::sequence_memory`]) aggregated with the
     /// memories of the frames before it (`history`, oldest first).
-    fn aggregate_sequence(&self, history: &[&Tokens], current: &Tokens, _memory: &Tokens) -> Result<Tokens, EngineError> {
+    fn aggregate_sequence(
+        &self,
+        history: &[&Tokens],
+        current: &Tokens,
+        _memory: &Tokens,
+    ) -> Result<Tokens, EngineError> {
         let mut frames = history.to_vec();
         frames.push(current);
         self.aggregate(&frames)

@@ -682,7 +682,7 @@ impl Engine for TractEngine {
         let agg = self.aggregator()?;
         if agg.summarizer.is_some() {
             agg.plan(frames.len())?; // the count's error before any work
-            // every frame's summaries first, as a session makes them one frame at a time
+                                     // every frame's summaries first, as a session makes them one frame at a time
             let memories = frames.iter().map(|f| self.sequence_memory(f)).collect::<Result<Vec<_>, _>>()?;
             let ((current, _), (memory, history)) = frames
                 .split_last()
@@ -712,7 +712,12 @@ impl Engine for TractEngine {
         tokens(stage.name, "summaries", *s, c, stage.run(tvec![frame.value()])?)
     }
 
-    fn aggregate_sequence(&self, history: &[&Tokens], current: &Tokens, memory: &Tokens) -> Result<Tokens, EngineError> {
+    fn aggregate_sequence(
+        &self,
+        history: &[&Tokens],
+        current: &Tokens,
+        memory: &Tokens,
+    ) -> Result<Tokens, EngineError> {
         let agg = self.aggregator()?;
         let Some((_, s)) = &agg.summarizer else {
             let mut frames = history.to_vec();
@@ -787,8 +792,8 @@ mod tests {
 
     /// The shipped bundle's aggregator file and its summaries stage, if any.
     fn shipped_aggregator(dir: &Path, spec: &ModelSpec) -> (PathBuf, Option<(PathBuf, usize)>) {
-        let summaries = (spec.sequence_summaries > 0)
-            .then(|| (dir.join("sequence_summaries.onnx"), spec.sequence_summaries));
+        let summaries =
+            (spec.sequence_summaries > 0).then(|| (dir.join("sequence_summaries.onnx"), spec.sequence_summaries));
         (dir.join("sequence_aggregator.onnx"), summaries)
     }
 

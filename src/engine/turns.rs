@@ -177,7 +177,12 @@ impl Engine for PlanTurns {
         self.inner.sequence_memory(tokens)
     }
 
-    fn aggregate_sequence(&self, history: &[&Tokens], current: &Tokens, memory: &Tokens) -> Result<Tokens, EngineError> {
+    fn aggregate_sequence(
+        &self,
+        history: &[&Tokens],
+        current: &Tokens,
+        memory: &Tokens,
+    ) -> Result<Tokens, EngineError> {
         self.inner.aggregate_sequence(history, current, memory)
     }
 
