@@ -16,7 +16,9 @@
 //! the others, but not while the pool sheds load, so the model keeps both
 //! cores for throughput and, under a refusal storm, the frames it takes
 //! run where nothing preempts them (at 10x overload 1.00-1.28x the
-//! unloaded p99, at the unpinned closed-loop rate).
+//! unloaded p99, at the unpinned closed-loop rate). That layout is the
+//! default (`--network-cpus auto`, [`auto_network`]): the first eighth of
+//! the CPUs, shared; `--network-cpus all` pins nothing.
 
 use std::fmt;
 use std::str::FromStr;
