@@ -171,6 +171,15 @@ fn our_preprocessing_of_the_fixture_files_is_close_to_pytorch() {
     }
 }
 
+/// The fixture walk's image tokens as PyTorch computed them, repeated to
+/// `count` frames (0: the walk's own n); and n.
+fn fixture_frames(fx: &Fixtures, spec: &floorloc::engine::ModelSpec, count: usize) -> (usize, Vec<Tokens>) {
+    let (shape, data) = fx.tensor("image_tokens");
+    let n = shape[0];
+    let count = if count == 0 { n } else { count };
+    (n, (0..count).map(|i| Tokens::new(spec.image_tokens, spec.dim, chunk(&data, i % n, n))).collect())
+}
+
 /// One plan per frame count (engine::tract): every count from 1 to the
 /// manifest's maximum runs, the past frames' order does not matter (they
 /// carry no order embedding, only the last frame is marked), and a count
@@ -181,9 +190,7 @@ fn the_aggregator_takes_every_frame_count_up_to_its_maximum() {
     let engine = engine();
     let spec = engine.spec().clone();
     let (k, c) = (spec.image_tokens, spec.dim);
-    let (shape, data) = fx.tensor("image_tokens");
-    let n = shape[0];
-    let tokens: Vec<Tokens> = (0..spec.max_frames).map(|i| Tokens::new(k, c, chunk(&data, i % n, n))).collect();
+    let (n, tokens) = fixture_frames(&fx, &spec, spec.max_frames);
     let refs: Vec<&Tokens> = tokens.iter().collect();
     // PyTorch's tokens after each of the fixture walk's frames (frames 0..m aggregated)
     let (by_count_shape, by_count) = fx.tensor("aggregated_by_count");
@@ -231,9 +238,7 @@ fn a_session_keeps_each_frames_memory_and_aggregates_from_it() {
     let engine = engine();
     let spec = engine.spec().clone();
     let (k, c) = (spec.image_tokens, spec.dim);
-    let (shape, data) = fx.tensor("image_tokens");
-    let n = shape[0];
-    let tokens: Vec<Tokens> = (0..n).map(|i| Tokens::new(k, c, chunk(&data, i, n))).collect();
+    let (n, tokens) = fixture_frames(&fx, &spec, 0);
     let memories: Vec<Tokens> = tokens.iter().map(|t| engine.sequence_memory(t).unwrap()).collect();
     let tol = fx.tolerance();
     if spec.sequence_summaries > 0 {

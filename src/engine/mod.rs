@@ -143,6 +143,11 @@ pub struct FusionOutput {
 /// The inference stages of a bundle. Implementations are shared by every
 /// worker thread, so `&self` methods must be safe to call concurrently.
 /// Slices are batches: one output per input, in order.
+/// `history`'s frames, then `current`: the frames an aggregator takes.
+pub(crate) fn then<'a>(history: &[&'a Tokens], current: &'a Tokens) -> Vec<&'a Tokens> {
+    history.iter().copied().chain([current]).collect()
+}
+
 pub trait Engine: Send + Sync + 'static {
     fn spec(&self) -> &ModelSpec;
     fn encode_floorplan(&self, plan: &Preprocessed) -> Result<Tokens, EngineError>;
@@ -164,9 +169,7 @@ pub trait Engine: Send + Sync + 'static {
         current: &Tokens,
         _memory: &Tokens,
     ) -> Result<Tokens, EngineError> {
-        let mut frames = history.to_vec();
-        frames.push(current);
-        self.aggregate(&frames)
+        self.aggregate(&then(history, current))
     }
     fn fuse(&self, pairs: &[(&Tokens, &Tokens)]) -> Result<Vec<FusionOutput>, EngineError>;
     /// Work done once per floorplan's tokens ahead of its frames, for tokens

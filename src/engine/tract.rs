@@ -634,6 +634,13 @@ fn tokens(name: &'static str, what: &str, rows: usize, dim: usize, out: Vec<TVal
     Tokens::from_value(rows, dim, value).map_err(|reason| EngineError::stage(name, format!("{what}: {reason}")))
 }
 
+/// Frames' [1, rows, dim] tensors side by side, as one [1, frames, rows, dim].
+fn side_by_side(name: &'static str, held: &[TValue]) -> Result<TValue, EngineError> {
+    let mut t = Tensor::stack_tensors(0, held).map_err(|e| EngineError::stage(name, e))?;
+    t.insert_axis(0).map_err(|e| EngineError::stage(name, e))?;
+    Ok(t.into())
+}
+
 /// Tokens go into a stage as they are held ([1, rows, dim]), so their
 /// shape, not only their count, must be the stage's.
 fn expect_shape(name: &'static str, what: &str, t: &Tokens, rows: usize, dim: usize) -> Result<(), EngineError> {
@@ -697,10 +704,9 @@ impl Engine for TractEngine {
             expect_shape(stage.name, "a frame's image_tokens", f, k, c)?;
             held.push(f.value());
         }
-        // the frames' [1, k, c] tensors side by side: [frames, k, c] (one copy), then [1, frames, k, c]
-        let mut input = Tensor::stack_tensors(0, &held).map_err(|e| EngineError::stage(stage.name, e))?;
-        input.insert_axis(0).map_err(|e| EngineError::stage(stage.name, e))?;
-        tokens(stage.name, "image_tokens", k, c, stage.run(tvec![input.into()])?)
+        // the frames' [1, k, c] tensors side by side: [1, frames, k, c] (one copy)
+        let input = side_by_side(stage.name, &held)?;
+        tokens(stage.name, "image_tokens", k, c, stage.run(tvec![input])?)
     }
 
     fn sequence_memory(&self, frame: &Tokens) -> Result<Tokens, EngineError> {
@@ -720,9 +726,7 @@ impl Engine for TractEngine {
     ) -> Result<Tokens, EngineError> {
         let agg = self.aggregator()?;
         let Some((_, s)) = &agg.summarizer else {
-            let mut frames = history.to_vec();
-            frames.push(current);
-            return self.aggregate(&frames);
+            return self.aggregate(&super::then(history, current));
         };
         let stage = agg.plan(history.len() + 1)?;
         let (k, c) = (self.spec.image_tokens, self.spec.dim);
@@ -732,10 +736,9 @@ impl Engine for TractEngine {
             expect_shape(stage.name, "a frame's summaries", m, *s, c)?;
             held.push(m.value());
         }
-        // [frames, s, c] (a copy of a few rows a frame), then [1, frames, s, c]
-        let mut summaries = Tensor::stack_tensors(0, &held).map_err(|e| EngineError::stage(stage.name, e))?;
-        summaries.insert_axis(0).map_err(|e| EngineError::stage(stage.name, e))?;
-        tokens(stage.name, "image_tokens", k, c, stage.run(tvec![current.value(), summaries.into()])?)
+        // [1, frames, s, c] (a copy of a few rows a frame)
+        let summaries = side_by_side(stage.name, &held)?;
+        tokens(stage.name, "image_tokens", k, c, stage.run(tvec![current.value(), summaries])?)
     }
 
     fn prepare_floorplan(&self, tokens: &Tokens) {
