@@ -8,8 +8,12 @@
 //! Protocol: it prints one JSON line `{"ready": ...}`, then answers each
 //! `run STAGE REPS` with `{"stage": STAGE, "ms": [...]}`; `quit` or end of
 //! input stops it. STAGE is floorplan_encoder, image_encoder,
-//! sequence_aggregator (max_frames frames; `sequence_aggregator@N` for N
-//! frames), fusion (the floorplan's tokens folded into its own plan, as the
+//! sequence_aggregator (`Engine::aggregate` over max_frames frames' tokens;
+//! `sequence_aggregator@N` for N frames), sequence_step (what the server runs
+//! for a SEQUENCE frame besides its encode: the new frame's memory, then the
+//! aggregator over it and max_frames - 1 stored ones; `sequence_step@N`; the
+//! same as sequence_aggregator for a bundle without a `sequence_summaries`
+//! stage, whose memories are the tokens), fusion (the floorplan's tokens folded into its own plan, as the
 //! server runs it, where the fusion file is small enough to fold: `ready`'s
 //! `folds_floorplans`), fusion_shared (one plan for every floorplan), fold (folding a
 //! floorplan's tokens into its own fusion plan, which the server's encode_floorplan
@@ -38,6 +42,8 @@ struct Inputs {
     frame: Preprocessed,
     plan_tokens: Tokens,
     frame_tokens: Vec<Tokens>,
+    /// What a SEQUENCE stream keeps of each of them (`Engine::sequence_memory`).
+    frame_memories: Vec<Tokens>,
     /// The fusion stage's answer on the first frame's tokens (postprocess input).
     head: FusionOutput,
 }
@@ -60,14 +66,30 @@ impl Inputs {
             .map(|i| Tokens::new(spec.image_tokens, spec.dim, noise(spec.image_tokens * spec.dim, 4 + i as u64)))
             .collect();
         let head = engine.fuse(&[(&frame_tokens[0], &plan_tokens)])?.remove(0);
+        let frame_memories = frame_tokens.iter().map(|t| engine.sequence_memory(t)).collect::<Result<_, _>>()?;
         Ok(Inputs {
             plan: image(spec.floorplan_size, 1),
             frame: image(spec.image_size, 2),
             plan_tokens,
             frame_tokens,
+            frame_memories,
             head,
         })
     }
+}
+
+/// N of `STAGE@N` (1..=max), or max for `STAGE` alone.
+fn frame_count(s: &str, stage: &str, max: usize) -> Result<usize, String> {
+    let n = match s.strip_prefix(stage).unwrap_or_default() {
+        "" => max,
+        tail => {
+            tail.strip_prefix('@').and_then(|n| n.parse().ok()).ok_or_else(|| format!("bad frame count in {s:?}"))?
+        }
+    };
+    if n == 0 || n > max {
+        return Err(format!("{s:?}: 1..={max} frames"));
+    }
+    Ok(n)
 }
 
 fn run_stage(engine: &TractEngine, shared: &TractEngine, inputs: &Inputs, stage: &str) -> Result<(), String> {
@@ -83,14 +105,15 @@ fn run_stage(engine: &TractEngine, shared: &TractEngine, inputs: &Inputs, stage:
             Ok(())
         }
         "image_encoder" => engine.encode_images(&[&inputs.frame]).map(drop),
-        "sequence_aggregator" => engine.aggregate(&inputs.frame_tokens.iter().collect::<Vec<_>>()).map(drop),
-        s if s.starts_with("sequence_aggregator@") => {
-            let n: usize =
-                s["sequence_aggregator@".len()..].parse().map_err(|_| format!("bad frame count in {s:?}"))?;
-            if n == 0 || n > inputs.frame_tokens.len() {
-                return Err(format!("{s:?}: 1..={} frames", inputs.frame_tokens.len()));
-            }
+        s if s.starts_with("sequence_aggregator") => {
+            let n = frame_count(s, "sequence_aggregator", inputs.frame_tokens.len())?;
             engine.aggregate(&inputs.frame_tokens[..n].iter().collect::<Vec<_>>()).map(drop)
+        }
+        s if s.starts_with("sequence_step") => {
+            let n = frame_count(s, "sequence_step", inputs.frame_tokens.len())?;
+            let history: Vec<&Tokens> = inputs.frame_memories[..n - 1].iter().collect();
+            let current = &inputs.frame_tokens[n - 1];
+            engine.sequence_memory(current).and_then(|m| engine.aggregate_sequence(&history, current, &m)).map(drop)
         }
         "fusion" => engine.fuse(&[(&inputs.frame_tokens[0], &inputs.plan_tokens)]).map(drop),
         "postprocess" => {
