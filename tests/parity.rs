@@ -269,6 +269,61 @@ fn a_session_keeps_each_frames_memory_and_aggregates_from_it() {
     }
 }
 
+/// A bundle whose aggregator takes every frame's tokens (the form of
+/// bundles before sloft-tiny 0.12.0, and of the attention aggregator: no
+/// `sequence_summaries` stage) still loads and answers as PyTorch did: the
+/// shipped bundle with its aggregator in that form,
+/// `tests/data/sequence_aggregator_frames.onnx` (`python -m
+/// floorloc_trainer.export --config tiny-light-aggregator --checkpoint
+/// ../models/sloft-tiny/weights.pt --frames-aggregator --out DIR`, the same
+/// weights). A stream then keeps each frame's tokens.
+#[test]
+fn a_bundle_whose_aggregator_takes_the_frames_tokens_answers_alike() {
+    use sha2::Digest;
+    if std::env::var_os("FLOORLOC_PARITY_BUNDLE").is_some() {
+        return; // the data file is the shipped bundle's aggregator
+    }
+    let fx = Fixtures::load();
+    let shipped = bundle();
+    let dir = tempfile::tempdir().unwrap();
+    let mut manifest: Value = serde_json::from_slice(&std::fs::read(shipped.join("manifest.json")).unwrap()).unwrap();
+    for stage in ["floorplan_encoder", "image_encoder", "fusion"] {
+        let file = manifest["stages"][stage]["file"].as_str().unwrap().to_string();
+        std::fs::copy(shipped.join(&file), dir.path().join(&file)).unwrap();
+    }
+    let frames_form = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/sequence_aggregator_frames.onnx");
+    let bytes = std::fs::read(&frames_form).unwrap();
+    std::fs::write(dir.path().join("sequence_aggregator.onnx"), &bytes).unwrap();
+    manifest["stages"].as_object_mut().unwrap().remove("sequence_summaries");
+    manifest["sequence"].as_object_mut().unwrap().remove("summaries");
+    manifest["stages"]["sequence_aggregator"] = serde_json::json!({
+        "file": "sequence_aggregator.onnx", "sha256": hex::encode(sha2::Sha256::digest(&bytes))});
+    std::fs::write(dir.path().join("manifest.json"), serde_json::to_vec(&manifest).unwrap()).unwrap();
+
+    let engine = TractEngine::load(dir.path()).unwrap();
+    let spec = engine.spec().clone();
+    assert_eq!(spec.sequence_summaries, 0);
+    let (n, tokens) = fixture_frames(&fx, &spec, 0);
+    let (_, by_count) = fx.tensor("aggregated_by_count");
+    let tol = fx.tolerance();
+    for m in 1..=n.min(spec.max_frames) {
+        let refs: Vec<&Tokens> = tokens[..m].iter().collect();
+        let out = engine.aggregate(&refs).unwrap();
+        let d = max_abs_diff(out.data(), &chunk(&by_count, m - 1, n));
+        assert!(d <= tol, "{m} frames: {d} over {tol}");
+        // a stream keeps the tokens themselves, and aggregates from them alike
+        let memory = engine.sequence_memory(&tokens[m - 1]).unwrap();
+        assert_eq!(memory.data(), tokens[m - 1].data());
+        let session = engine.aggregate_sequence(&refs[..m - 1], &tokens[m - 1], &memory).unwrap();
+        assert_eq!(session.data(), out.data(), "{m} frames");
+    }
+    // and the two forms agree with each other
+    let all: Vec<&Tokens> = tokens.iter().collect();
+    let d = max_abs_diff(engine.aggregate(&all).unwrap().data(), self::engine().aggregate(&all).unwrap().data());
+    eprintln!("the frames' form against the summaries' form, {n} frames: max abs diff {d:.2e}");
+    assert!(d < 1e-4, "{d}");
+}
+
 /// Each floorplan gets a fusion plan with its tokens folded in (engine::tract,
 /// `BakedFusion`): it answers as the shared plan does, for every fixture
 /// frame, and the floorplan's cached bytes count the folded plan.

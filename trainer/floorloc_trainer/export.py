@@ -257,9 +257,24 @@ def main(argv=None):
     ap.add_argument("--keep-weights", action="store_true",
                     help="also write weights.pt (the state dict the stages come from) into the bundle, so a "
                          "later change of the exported form needs no retraining: export --checkpoint BUNDLE/weights.pt")
+    ap.add_argument("--frames-aggregator", action="store_true",
+                    help="write only OUT/sequence_aggregator.onnx: the checkpoint's pooled aggregator in the "
+                         "form that takes every frame's tokens (bundles before 0.12.0; the Rust tests' "
+                         "tests/data/sequence_aggregator_frames.onnx)")
     args = ap.parse_args(argv)
 
     model, meta = load_model(args.config, args.checkpoint, args.seed)
+    if args.frames_aggregator:
+        agg, cfg = fold_all_norms(copy.deepcopy(model.aggregator)), model.cfg
+        frames = torch.export.Dim("frames", min=1, max=cfg.max_frames)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        path = export_stage("sequence_aggregator", AggregatorStage(agg), (torch.randn(1, 3, cfg.image.tokens, cfg.dim),),
+                            ["frame_tokens"], ["image_tokens"], {"frame_tokens": {1: frames}}, out)
+        diff = check_onnxruntime(path, AggregatorStage(model.aggregator), (torch.randn(1, 7, cfg.image.tokens, cfg.dim),),
+                                 ["frame_tokens"])
+        print(f"wrote {path} (onnxruntime max abs diff {diff})")
+        return
     evaluation = json.loads(Path(args.evaluation).read_text()) if args.evaluation else None
     export_bundle(model, Path(args.out), meta, evaluation=evaluation, fixtures=args.fixtures,
                   version=args.version, check=not args.skip_check, seed=args.seed, keep_weights=args.keep_weights)
