@@ -8,12 +8,13 @@
 //! Protocol: it prints one JSON line `{"ready": ...}`, then answers each
 //! `run STAGE REPS` with `{"stage": STAGE, "ms": [...]}`; `quit` or end of
 //! input stops it. STAGE is floorplan_encoder, image_encoder,
-//! sequence_aggregator (`Engine::aggregate` over max_frames frames' tokens;
-//! `sequence_aggregator@N` for N frames), sequence_step (what the server runs
-//! for a SEQUENCE frame besides its encode: the new frame's memory, then the
-//! aggregator over it and max_frames - 1 stored ones; `sequence_step@N`; the
-//! same as sequence_aggregator for a bundle without a `sequence_summaries`
-//! stage, whose memories are the tokens), fusion (the floorplan's tokens folded into its own plan, as the
+//! sequence_aggregator (the stage file alone, over max_frames frames:
+//! `sequence_aggregator@N` for N; with a `sequence_summaries` stage it reads
+//! the frames' stored summaries, without one their tokens),
+//! sequence_summaries (one frame's summaries, that stage alone),
+//! sequence_step (what the server runs for a SEQUENCE frame besides its
+//! encode: the new frame's memory, then the aggregator over it and the
+//! stored ones; `sequence_step@N`), fusion (the floorplan's tokens folded into its own plan, as the
 //! server runs it, where the fusion file is small enough to fold: `ready`'s
 //! `folds_floorplans`), fusion_shared (one plan for every floorplan), fold (folding a
 //! floorplan's tokens into its own fusion plan, which the server's encode_floorplan
@@ -105,9 +106,11 @@ fn run_stage(engine: &TractEngine, shared: &TractEngine, inputs: &Inputs, stage:
             Ok(())
         }
         "image_encoder" => engine.encode_images(&[&inputs.frame]).map(drop),
+        "sequence_summaries" => engine.sequence_memory(&inputs.frame_tokens[0]).map(drop),
         s if s.starts_with("sequence_aggregator") => {
             let n = frame_count(s, "sequence_aggregator", inputs.frame_tokens.len())?;
-            engine.aggregate(&inputs.frame_tokens[..n].iter().collect::<Vec<_>>()).map(drop)
+            let history: Vec<&Tokens> = inputs.frame_memories[..n - 1].iter().collect();
+            engine.aggregate_sequence(&history, &inputs.frame_tokens[n - 1], &inputs.frame_memories[n - 1]).map(drop)
         }
         s if s.starts_with("sequence_step") => {
             let n = frame_count(s, "sequence_step", inputs.frame_tokens.len())?;

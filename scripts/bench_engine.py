@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import onnx_flops  # noqa: E402
 
-STAGES = ["floorplan_encoder", "image_encoder", "sequence_aggregator", "fusion"]
+STAGES = ["floorplan_encoder", "image_encoder", "sequence_summaries", "sequence_aggregator", "fusion"]
 
 
 def cpu_ghz() -> float:
@@ -110,10 +110,14 @@ class Ort:
         u = lambda *shape: rng.uniform(-1, 1, size=shape).astype(np.float32)  # noqa: E731
         c, sf, si = manifest["dim"], manifest["floorplan"]["size"], manifest["image"]["size"]
         kf, ki = manifest["floorplan"]["tokens"], manifest["image"]["tokens"]
+        summaries = (manifest.get("sequence") or {}).get("summaries")
         feeds = {
             "floorplan_encoder": {"floorplan": u(1, 3, sf, sf)},
             "image_encoder": {"image": u(1, 3, si, si)},
-            "sequence_aggregator": {"frame_tokens": u(1, frames, ki, c)},
+            # with a sequence_summaries stage the aggregator reads every frame's summaries
+            "sequence_summaries": {"frame_tokens": u(1, ki, c)},
+            "sequence_aggregator": ({"frame_tokens": u(1, ki, c), "summaries": u(1, frames, summaries, c)}
+                                    if summaries else {"frame_tokens": u(1, frames, ki, c)}),
             "fusion": {"image_tokens": u(1, ki, c), "floorplan_tokens": u(1, kf, c)},
         }
         self.sessions = {}
