@@ -140,14 +140,14 @@ pub struct FusionOutput {
     pub kappa_raw: f32,
 }
 
-/// The inference stages of a bundle. Implementations are shared by every
-/// worker thread, so `&self` methods must be safe to call concurrently.
-/// Slices are batches: one output per input, in order.
 /// `history`'s frames, then `current`: the frames an aggregator takes.
 pub(crate) fn then<'a>(history: &[&'a Tokens], current: &'a Tokens) -> Vec<&'a Tokens> {
     history.iter().copied().chain([current]).collect()
 }
 
+/// The inference stages of a bundle. Implementations are shared by every
+/// worker thread, so `&self` methods must be safe to call concurrently.
+/// Slices are batches: one output per input, in order.
 pub trait Engine: Send + Sync + 'static {
     fn spec(&self) -> &ModelSpec;
     fn encode_floorplan(&self, plan: &Preprocessed) -> Result<Tokens, EngineError>;

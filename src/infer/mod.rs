@@ -129,7 +129,8 @@ impl FrameInput {
 /// One frame to localize.
 pub struct FrameJob {
     pub frame: FrameInput,
-    /// Earlier frames' image tokens, oldest first (SEQUENCE mode).
+    /// What the stream kept of its earlier frames (`Engine::sequence_memory`),
+    /// oldest first (SEQUENCE mode).
     pub history: Vec<Arc<Tokens>>,
     /// Run the sequence aggregator over history + this frame.
     pub aggregate: bool,
