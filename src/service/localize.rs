@@ -1,6 +1,6 @@
 //! Localizing frames: one at a time (unary) or as a stream whose session
-//! keeps the floorplan's tokens and, in SEQUENCE mode, a ring of the last
-//! frames' image tokens.
+//! keeps the floorplan's tokens and, in SEQUENCE mode, a ring of what the
+//! engine keeps of the last frames (their summaries, or their image tokens).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
