@@ -10,7 +10,9 @@ with augmentation so that one plan encode serves several frames.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, replace
+from functools import partial
 
 import numpy as np
 import torch
@@ -92,14 +94,59 @@ def room_map(seed: int, split: str, cfg: ModelConfig) -> np.ndarray:
     return np.append(types, np.uint8(OUTSIDE))[room]  # room -1 picks OUTSIDE
 
 
-def build_room_maps(split: str, floors: int, cfg: ModelConfig, progress: bool = True) -> np.ndarray:
-    seeds = world.split_seeds(split, floors)
-    it = seeds
-    if progress:
+def pool_workers() -> int:
+    """Processes that build a pool's floors: every CPU this process may use
+    (FLOORLOC_POOL_WORKERS overrides; 1 builds in this process)."""
+    env = os.environ.get("FLOORLOC_POOL_WORKERS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+def per_floor(fn, seeds, desc: str | None, workers: int | None = None) -> list:
+    """[fn(seed) for seed in seeds], in order, over pool_workers() processes.
+    Every floor is built from its seed alone, so the result is the same
+    whatever the number of workers (test_a_pool_is_the_same_built_in_parallel).
+    The workers are spawned, not forked: a fork of a process whose OpenMP
+    pool has run can hang in the child."""
+    workers = pool_workers() if workers is None else workers
+    seeds = list(seeds)
+    bar = None
+    if desc:
         from tqdm import tqdm
 
-        it = tqdm(seeds, desc=f"{split} room maps", unit="floor")
-    return np.stack([room_map(s, split, cfg) for s in it])
+        bar = tqdm(total=len(seeds), desc=desc, unit="floor")
+    out = []
+    if workers <= 1 or len(seeds) < 2 * workers:
+        for s in seeds:
+            out.append(fn(s))
+            if bar:
+                bar.update()
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers, initializer=_single_threaded) as pool:
+            for r in pool.imap(fn, seeds, chunksize=4):
+                out.append(r)
+                if bar:
+                    bar.update()
+    if bar:
+        bar.close()
+    return out
+
+
+def _single_threaded() -> None:
+    torch.set_num_threads(1)
+
+
+def build_room_maps(split: str, floors: int, cfg: ModelConfig, progress: bool = True,
+                    workers: int | None = None) -> np.ndarray:
+    seeds = world.split_seeds(split, floors)
+    fn = partial(room_map, split=split, cfg=cfg)
+    return np.stack(per_floor(fn, seeds, f"{split} room maps" if progress else None, workers))
 
 
 def make_floor_sample(seed: int, split: str, cfg: ModelConfig, walks: int, frames: int) -> FloorSample:
@@ -142,14 +189,10 @@ def replan(pool: list[FloorSample], size: int, cfg: ModelConfig, in_place: bool 
 
 
 def build_pool(split: str, floors: int, cfg: ModelConfig, walks: int = 4, frames: int = 7,
-               progress: bool = True) -> list[FloorSample]:
+               progress: bool = True, workers: int | None = None) -> list[FloorSample]:
     seeds = world.split_seeds(split, floors)
-    it = seeds
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(seeds, desc=f"{split} floors", unit="floor")
-    return [make_floor_sample(s, split, cfg, walks, frames) for s in it]
+    fn = partial(make_floor_sample, split=split, cfg=cfg, walks=walks, frames=frames)
+    return per_floor(fn, seeds, f"{split} floors" if progress else None, workers)
 
 
 def frames_to_tensor(frames: np.ndarray, size: int, mean, std) -> torch.Tensor:

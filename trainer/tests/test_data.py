@@ -60,3 +60,19 @@ def test_room_map_marks_every_ground_truth_pose_inside_a_room(name):
     assert (rooms[ij[:, 1], ij[:, 0]] != data.OUTSIDE).all()
     assert (rooms[~fs.valid] == data.OUTSIDE).all()  # padding is outside
     assert len(set(rooms[fs.valid].tolist()) - {data.OUTSIDE}) >= 2  # several room types
+
+
+def test_a_pool_is_the_same_built_in_parallel():
+    """Each floor is built from its seed alone, so two worker processes give
+    the pool (and the room maps) one process gives, in the same order."""
+    from floorloc_trainer import data
+
+    cfg = config.get("tiny")
+    one = data.build_pool("val", 4, cfg, walks=1, frames=2, progress=False, workers=1)
+    two = data.build_pool("val", 4, cfg, walks=1, frames=2, progress=False, workers=2)
+    assert [fs.seed for fs in one] == [fs.seed for fs in two]
+    for a, b in zip(one, two):
+        assert np.array_equal(a.plan, b.plan) and np.array_equal(a.frames, b.frames)
+        assert np.array_equal(a.xy, b.xy) and np.array_equal(a.yaw, b.yaw)
+    assert np.array_equal(data.build_room_maps("val", 4, cfg, progress=False, workers=1),
+                          data.build_room_maps("val", 4, cfg, progress=False, workers=2))
