@@ -213,14 +213,35 @@ def summarize(rows: list[dict]) -> dict:
     return res
 
 
+# Test floors of an evaluation. 600 x 6 walks = 3,600 frames resolve R@1m
+# near 25 % to about +-0.7 points (one standard error); the first 150 floors
+# alone (900 frames, the evaluation up to bundle 0.12.0, on which every
+# earlier bundle was chosen) read 29.0 % for 0.12.0 where all 600 read 24.8.
+TEST_FLOORS = 600
+
+
+def write_into_manifest(bundle: Path, evaluation: dict) -> None:
+    """The bundle's manifest.json with `evaluation` replaced, its other
+    fields and their order kept (written atomically)."""
+    path = bundle / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["evaluation"] = evaluation
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    tmp.replace(path)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="tiny", choices=sorted(configs.CONFIGS))
     ap.add_argument("--checkpoint", help="checkpoint (.pt); random weights if absent")
-    ap.add_argument("--floors", type=int, default=150, help="test floors")
+    ap.add_argument("--floors", type=int, default=TEST_FLOORS,
+                    help="test floors (the first 150 are those every comparison up to bundle 0.12.0 used)")
     ap.add_argument("--walks", type=int, default=6, help="7-frame walks per test floor")
     ap.add_argument("--cache", default=".cache")
     ap.add_argument("--out", help="write the JSON here")
+    ap.add_argument("--manifest", help="a bundle folder whose manifest.json gets this evaluation as its "
+                                       "`evaluation` (nothing else in it changes)")
     ap.add_argument("--plan-turns", type=int, default=1, choices=(1, 2, 4),
                     help="test-time rotation: combine the answers against the plan turned by 0 and 180 deg (2) "
                          "or by every quarter turn (4), as the service's --plan-turns does; 1: the model alone")
@@ -241,6 +262,8 @@ def main(argv=None):
     text = json.dumps(res, indent=2)
     if args.out:
         Path(args.out).write_text(text + "\n")
+    if args.manifest:
+        write_into_manifest(Path(args.manifest), res)
     for k in ("single", "sequence", "single_ambiguous", "sequence_ambiguous"):
         print(k, json.dumps(res[k]))
     for k, v in res["baselines"].items():

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from .data import frames_to_tensor
+from .evaluate import TEST_FLOORS
 from .evaluate import run as evaluate_run
 from .export import aggregator_alt_args, aggregator_specs, check_onnxruntime, export_stage, sequence_entry, sha256
 from .from_bundle import OrtStage, aggregator_state, bundle_config, fusion_from_onnx
@@ -312,7 +313,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-3)
     add_frozen_stage_options(ap)
-    ap.add_argument("--test-floors", type=int, default=150)
+    ap.add_argument("--test-floors", type=int, default=TEST_FLOORS)
     ap.add_argument("--test-walks", type=int, default=6)
     ap.add_argument("--save", help="also write the trained aggregator's state dict and meta here (.pt)")
     args = ap.parse_args(argv)
