@@ -111,7 +111,9 @@ def per_floor(fn, seeds, desc: str | None, workers: int | None = None) -> list:
     Every floor is built from its seed alone, so the result is the same
     whatever the number of workers (test_a_pool_is_the_same_built_in_parallel).
     The workers are spawned, not forked: a fork of a process whose OpenMP
-    pool has run can hang in the child."""
+    pool has run can hang in the child. A spawned worker imports the
+    caller's main module, so a script fed on stdin (`python -`) needs
+    FLOORLOC_POOL_WORKERS=1."""
     workers = pool_workers() if workers is None else workers
     seeds = list(seeds)
     bar = None
