@@ -20,6 +20,8 @@
 # 0.10.0, whose sequence aggregator is last trained again without its MLP
 # (retrain_aggregator --mlp-ratio 0, NOMLP_STEPS) as the shipped 0.12.0 (0.11.0
 # and 0.11.1 were the same weights in earlier exported forms);
+# Each evaluation runs on the 600 test floors (evaluate.TEST_FLOORS: about
+# 4 minutes, 83 s more the first time to build their pool).
 # trainer/README.md, "More floors", "A lighter position head", "Reading the
 # yaw off its bins" and "An aggregator without its MLP".
 set -euo pipefail
