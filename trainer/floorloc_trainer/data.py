@@ -9,7 +9,9 @@ with augmentation so that one plan encode serves several frames.
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import multiprocessing as mp
 import os
 from dataclasses import dataclass, replace
 from functools import partial
@@ -114,30 +116,15 @@ def per_floor(fn, seeds, desc: str | None, workers: int | None = None) -> list:
     pool has run can hang in the child. A spawned worker imports the
     caller's main module, so a script fed on stdin (`python -`) needs
     FLOORLOC_POOL_WORKERS=1."""
+    from tqdm import tqdm
+
     workers = pool_workers() if workers is None else workers
     seeds = list(seeds)
-    bar = None
-    if desc:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(seeds), desc=desc, unit="floor")
-    out = []
-    if workers <= 1 or len(seeds) < 2 * workers:
-        for s in seeds:
-            out.append(fn(s))
-            if bar:
-                bar.update()
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers, initializer=_single_threaded) as pool:
-            for r in pool.imap(fn, seeds, chunksize=4):
-                out.append(r)
-                if bar:
-                    bar.update()
-    if bar:
-        bar.close()
-    return out
+    parallel = workers > 1 and len(seeds) >= 2 * workers
+    with (mp.get_context("spawn").Pool(workers, initializer=_single_threaded) if parallel
+          else contextlib.nullcontext()) as pool:
+        results = pool.imap(fn, seeds, chunksize=4) if parallel else map(fn, seeds)
+        return list(tqdm(results, total=len(seeds), desc=desc, unit="floor", disable=desc is None))
 
 
 def _single_threaded() -> None:

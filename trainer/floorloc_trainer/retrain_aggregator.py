@@ -35,8 +35,7 @@ import numpy as np
 import torch
 
 from .data import frames_to_tensor
-from .evaluate import TEST_FLOORS
-from .evaluate import run as evaluate_run
+from .evaluate import TEST_FLOORS, run as evaluate_run
 from .export import aggregator_alt_args, aggregator_specs, check_onnxruntime, export_stage, sequence_entry, sha256
 from .from_bundle import OrtStage, aggregator_state, bundle_config, fusion_from_onnx
 from .losses import focal_heatmap_loss, gaussian_target, heatmap_cross_entropy, von_mises_nll
